@@ -1,0 +1,42 @@
+"""Typed errors. Every error names the file, element or value that caused it."""
+
+from __future__ import annotations
+
+
+class AssemblerlError(Exception):
+    """Base class of all errors raised by assemblerl."""
+
+
+class FurnitureFormatError(AssemblerlError, ValueError):
+    """A furniture file (XML or mesh) is malformed, incomplete or inconsistent.
+
+    :param path: the file at fault.
+    :param message: what is wrong, naming the element or attribute.
+    """
+
+    def __init__(self, path: object, message: str) -> None:
+        self.path = str(path)
+        self.message = message
+        super().__init__(f"{self.path}: {message}")
+
+
+class UnknownFurnitureError(AssemblerlError, KeyError):
+    """A furniture name that is not in the library.
+
+    :param name: the name asked for.
+    :param known: the names that the library does hold.
+    """
+
+    def __init__(self, name: str, known: list[str]) -> None:
+        self.name = name
+        self.known = sorted(known)
+        shown = ", ".join(self.known[:40]) + (" ..." if len(self.known) > 40 else "")
+        super().__init__(f"unknown furniture {name!r}; known: {shown}")
+
+    def __str__(self) -> str:  # KeyError would quote the whole message
+        return str(self.args[0])
+
+
+class InvalidActionError(AssemblerlError, ValueError):
+    """An action index or tuple outside the action space (not to be confused with an
+    action that is in the space but invalid in the current state, which is an outcome)."""

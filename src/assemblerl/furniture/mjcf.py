@@ -1,0 +1,262 @@
+"""Loader for the IKEA Furniture Assembly Environment format (MuJoCo MJCF XML + STL).
+
+What is read (MuJoCo semantics, nothing special-cased for the shipped files):
+
+- ``<compiler meshdir=... angle=...>`` (``angle`` defaults to degrees, as in MuJoCo);
+- ``<asset><mesh name file scale>``: ``scale`` (1 or 3 numbers) converts STL units to metres;
+  a mesh without ``name`` is named after its file, as MuJoCo does;
+- every ``<body>`` (nested bodies compose their parent's pose) is a part; its ``pos``/``quat``
+  (``w x y z``; ``euler`` and ``axisangle`` also accepted) is the part's target pose;
+- a body's geometry is the union of its ``mesh`` geoms placed by the geom's pose; a body
+  with no mesh geom falls back to its visible primitive geoms (box, sphere, cylinder, capsule);
+- a body's connection sites are its ``<site>`` children whose name contains ``conn_site``,
+  in document order; a name whose last field contains ``fake`` marks a distractor.
+
+Parts with fewer sites than ``sites_per_part`` get deterministic distractor sites on their
+surface (marked fake). A part with more *real* sites than ``sites_per_part`` is an error.
+"""
+
+from __future__ import annotations
+
+import zlib
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+import numpy as np
+import trimesh
+
+from assemblerl.errors import FurnitureFormatError
+from assemblerl.furniture.model import Furniture, Part, Site, largest_part, parse_site_name
+from assemblerl.geometry.transforms import euler_xyz_to_matrix, make_pose, quat_wxyz_to_matrix
+
+DEFAULT_SITES_PER_PART = 6
+_PRIMITIVES = ("box", "sphere", "cylinder", "capsule", "ellipsoid")
+
+
+def _floats(path: Path, element: ET.Element, attr: str, sizes: tuple[int, ...]) -> np.ndarray | None:
+    text = element.get(attr)
+    if text is None:
+        return None
+    try:
+        values = np.array([float(v) for v in text.replace(",", " ").split()], dtype=float)
+    except ValueError:
+        raise FurnitureFormatError(
+            path, f"<{element.tag} name={element.get('name')!r}> {attr}={text!r} is not a list of numbers"
+        ) from None
+    if values.size not in sizes or not np.all(np.isfinite(values)):
+        raise FurnitureFormatError(
+            path,
+            f"<{element.tag} name={element.get('name')!r}> {attr}={text!r} needs "
+            f"{' or '.join(map(str, sizes))} finite numbers",
+        )
+    return values
+
+
+def _local_pose(path: Path, element: ET.Element, degrees: bool) -> np.ndarray:
+    """Pose of an MJCF element (body, geom, site) in its parent frame."""
+    pos = _floats(path, element, "pos", (3,))
+    rot = None
+    quat = _floats(path, element, "quat", (4,))
+    euler = _floats(path, element, "euler", (3,))
+    axisangle = _floats(path, element, "axisangle", (4,))
+    try:
+        if quat is not None:
+            rot = quat_wxyz_to_matrix(quat)
+        elif euler is not None:
+            rot = euler_xyz_to_matrix(euler, degrees=degrees)
+        elif axisangle is not None:
+            axis, angle = axisangle[:3], axisangle[3] * (np.pi / 180 if degrees else 1.0)
+            axis = axis / np.linalg.norm(axis)
+            rot = trimesh.transformations.rotation_matrix(angle, axis)[:3, :3]
+    except (ValueError, ZeroDivisionError, FloatingPointError) as exc:
+        raise FurnitureFormatError(path, f"<{element.tag} name={element.get('name')!r}>: {exc}") from None
+    return make_pose(pos, rot)
+
+
+def _parse(path: Path) -> ET.Element:
+    if not path.is_file():
+        raise FurnitureFormatError(path, "file not found")
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as exc:
+        raise FurnitureFormatError(path, f"malformed XML: {exc}") from None
+    if root.tag != "mujoco":
+        raise FurnitureFormatError(path, f"root element is <{root.tag}>, expected <mujoco>")
+    if root.find("worldbody") is None:
+        raise FurnitureFormatError(path, "no <worldbody> element")
+    return root
+
+
+class _MeshAssets:
+    """The ``<asset><mesh>`` table; loads each STL once, scaled to metres."""
+
+    def __init__(self, path: Path, root: ET.Element) -> None:
+        self.path = path
+        compiler = root.find("compiler")
+        meshdir = compiler.get("meshdir", "") if compiler is not None else ""
+        self.base = (path.parent / meshdir).resolve()
+        self.entries: dict[str, tuple[Path, np.ndarray]] = {}
+        self.cache: dict[str, trimesh.Trimesh] = {}
+        for mesh in root.iter("mesh"):
+            file = mesh.get("file")
+            if not file:
+                raise FurnitureFormatError(path, f"<mesh name={mesh.get('name')!r}> has no file attribute")
+            name = mesh.get("name") or Path(file).stem
+            scale = _floats(path, mesh, "scale", (1, 3))
+            scale = np.ones(3) if scale is None else np.broadcast_to(scale, (3,)).astype(float)
+            self.entries[name] = (self.base / file, scale)
+
+    def get(self, name: str, where: str) -> trimesh.Trimesh:
+        if name not in self.entries:
+            raise FurnitureFormatError(self.path, f"{where} uses mesh {name!r}, not declared in <asset>")
+        if name not in self.cache:
+            file, scale = self.entries[name]
+            if not file.is_file():
+                raise FurnitureFormatError(file, f"mesh file of {name!r} ({where}) not found")
+            try:
+                loaded = trimesh.load(file, force="mesh")
+            except Exception as exc:  # trimesh raises many kinds on corrupt files
+                raise FurnitureFormatError(file, f"cannot read mesh {name!r}: {exc}") from None
+            if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+                raise FurnitureFormatError(file, f"mesh {name!r} ({where}) is empty")
+            mesh = loaded.copy()
+            mesh.vertices = np.asarray(mesh.vertices) * scale
+            self.cache[name] = mesh
+        return self.cache[name].copy()
+
+
+def _primitive(path: Path, geom: ET.Element) -> trimesh.Trimesh:
+    kind = geom.get("type", "sphere")
+    size = _floats(path, geom, "size", (1, 2, 3))
+    if size is None:
+        raise FurnitureFormatError(path, f"<geom name={geom.get('name')!r} type={kind!r}> has no size")
+    if kind == "box":
+        return trimesh.creation.box(extents=2 * np.broadcast_to(size, (3,)))
+    if kind == "sphere":
+        return trimesh.creation.icosphere(subdivisions=2, radius=size[0])
+    if kind == "ellipsoid":
+        sphere = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+        sphere.vertices = np.asarray(sphere.vertices) * np.broadcast_to(size, (3,))
+        return sphere
+    half = size[1] if size.size > 1 else size[0]
+    if kind == "cylinder":
+        return trimesh.creation.cylinder(radius=size[0], height=2 * half)
+    return trimesh.creation.capsule(radius=size[0], height=2 * half)
+
+
+def _body_mesh(path: Path, body: ET.Element, assets: _MeshAssets, degrees: bool) -> trimesh.Trimesh:
+    name = body.get("name")
+    geoms = body.findall("geom")
+    pieces = []
+    for geom in geoms:
+        if geom.get("mesh") is not None and geom.get("type", "mesh") == "mesh":
+            mesh = assets.get(geom.get("mesh"), f"body {name!r}")
+            pieces.append(mesh.apply_transform(_local_pose(path, geom, degrees)))
+    if not pieces:  # fall back to visible primitives (collision helpers are named noviz_*)
+        for geom in geoms:
+            visible = not (geom.get("name") or "").startswith("noviz")
+            if geom.get("type", "sphere") in _PRIMITIVES and visible:
+                pieces.append(_primitive(path, geom).apply_transform(_local_pose(path, geom, degrees)))
+    if not pieces:
+        raise FurnitureFormatError(path, f"<body name={name!r}> has no geometry (no mesh or visible geom)")
+    return pieces[0] if len(pieces) == 1 else trimesh.util.concatenate(pieces)
+
+
+def _walk_bodies(parent: ET.Element, parent_pose: np.ndarray, path: Path, degrees: bool):
+    for body in parent.findall("body"):
+        pose = parent_pose @ _local_pose(path, body, degrees)
+        yield body, pose
+        yield from _walk_bodies(body, pose, path, degrees)
+
+
+def distractor_sites(
+    furniture_name: str, part_name: str, mesh: trimesh.Trimesh, real: list[Site], count: int
+) -> list[Site]:
+    """``count`` deterministic fake sites on the part's surface, spread away from real sites.
+
+    Candidates are surface points drawn with a seed derived from the furniture and part
+    names (so a given file always gets the same distractors); they are then picked by
+    farthest-point order starting from the real sites. Their orientation copies the part's
+    first real site (so they look like plausible sites to a learner), or identity.
+    """
+    if count <= 0:
+        return []
+    seed = zlib.crc32(f"{furniture_name}/{part_name}".encode())
+    rng = np.random.default_rng(seed)
+    n_candidates = max(64, 16 * count)
+    candidates, _ = trimesh.sample.sample_surface(mesh, n_candidates, seed=int(rng.integers(2**31)))
+    candidates = np.asarray(candidates, dtype=float)
+    chosen: list[np.ndarray] = []
+    anchors = [s.position for s in real] or [candidates[0]]
+    dist = np.min(np.linalg.norm(candidates[:, None] - np.asarray(anchors)[None], axis=2), axis=1)
+    if not real:
+        chosen.append(candidates[0])
+    while len(chosen) < count:
+        idx = int(np.argmax(dist))
+        chosen.append(candidates[idx])
+        dist = np.minimum(dist, np.linalg.norm(candidates - candidates[idx], axis=1))
+    rot = real[0].pose[:3, :3] if real else np.eye(3)
+    group = real[0].group if real else f"{part_name}-any"
+    return [
+        Site(f"{group},conn_site_fake_gen{k + 1}", make_pose(p, rot), group, (), True)
+        for k, p in enumerate(chosen[:count])
+    ]
+
+
+def _body_sites(path: Path, body: ET.Element, degrees: bool) -> tuple[list[Site], list[Site]]:
+    real, fake = [], []
+    for site in body.findall("site"):
+        name = site.get("name") or ""
+        if "conn_site" not in name:
+            continue
+        _, _, is_fake = parse_site_name(name)
+        (fake if is_fake else real).append(Site.from_name(name, _local_pose(path, site, degrees)))
+    return real, fake
+
+
+def load_mjcf(
+    path: str | Path,
+    sites_per_part: int = DEFAULT_SITES_PER_PART,
+    seed: int | str | None = None,
+) -> Furniture:
+    """Read a furniture from an IKEA-format MJCF file.
+
+    :param path: the XML file; meshes are resolved relative to it (and ``compiler/meshdir``).
+    :param sites_per_part: every part gets exactly this many sites (real first, then the
+        file's fake sites, then generated distractors).
+    :param seed: seed part by name or index; default the part with the largest surface area.
+    :raises FurnitureFormatError: naming the file and element at fault.
+    """
+    path = Path(path)
+    root = _parse(path)
+    compiler = root.find("compiler")
+    degrees = (compiler.get("angle", "degree") if compiler is not None else "degree") != "radian"
+    assets = _MeshAssets(path, root)
+    name = root.get("model") or path.stem
+    parts: list[Part] = []
+    for body, pose in _walk_bodies(root.find("worldbody"), np.eye(4), path, degrees):
+        body_name = body.get("name")
+        if not body_name:
+            raise FurnitureFormatError(path, "a <body> has no name attribute")
+        mesh = _body_mesh(path, body, assets, degrees)
+        real, fake = _body_sites(path, body, degrees)
+        if len(real) > sites_per_part:
+            raise FurnitureFormatError(
+                path,
+                f"part {body_name!r} has {len(real)} real connection sites, more than "
+                f"sites_per_part={sites_per_part}; load it with sites_per_part={len(real)} "
+                f"(CLI: --sites-per-part {len(real)})",
+            )
+        sites = (real + fake)[:sites_per_part]
+        sites += distractor_sites(name, body_name, mesh, real, sites_per_part - len(sites))
+        parts.append(Part(body_name, mesh, pose, tuple(sites)))
+    if len(parts) < 2:
+        raise FurnitureFormatError(path, f"needs at least 2 bodies, found {len(parts)}")
+    seed_index = largest_part(parts)
+    furniture = Furniture(name, tuple(parts), seed_index, str(path))
+    if seed is not None:
+        try:
+            furniture = furniture.with_seed(seed)
+        except (KeyError, ValueError) as exc:
+            raise FurnitureFormatError(path, f"seed {seed!r}: {exc}") from None
+    return furniture

@@ -1,0 +1,203 @@
+"""Immutable description of a furniture: parts, their meshes, target poses and sites.
+
+Frames: every part has its own frame (the MuJoCo body frame). ``Part.mesh`` is in that
+frame, in metres. ``Part.target_pose`` maps the part frame to the frame of the assembled
+furniture. ``Site.pose`` maps the site frame to the part frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+import trimesh
+
+from assemblerl.errors import UnknownFurnitureError
+
+
+def _frozen(array: np.ndarray, shape: tuple[int, ...], what: str) -> np.ndarray:
+    out = np.array(array, dtype=float, copy=True)
+    if out.shape != shape:
+        raise ValueError(f"{what} must have shape {shape}, got {out.shape}")
+    if not np.all(np.isfinite(out)):
+        raise ValueError(f"{what} has non-finite entries")
+    out.setflags(write=False)
+    return out
+
+
+def parse_site_name(name: str) -> tuple[str, tuple[float, ...], bool]:
+    """Split an IKEA site name into its group pair, allowed angles and fake flag.
+
+    ``"table-leg,0,90,180,270,conn_site1"`` gives ``("table-leg", (0, 90, 180, 270), False)``;
+    a name whose last field contains ``fake`` is a distractor.
+    """
+    fields = [f.strip() for f in name.split(",")]
+    group = fields[0]
+    angles: list[float] = []
+    for f in fields[1:-1]:
+        try:
+            angles.append(float(f))
+        except ValueError:
+            continue
+    return group, tuple(angles), "fake" in fields[-1]
+
+
+def reverse_group(group: str) -> str:
+    """``"a-b"`` -> ``"b-a"`` (the group a matching site carries)."""
+    head, _, tail = group.partition("-")
+    return f"{tail}-{head}" if tail else group
+
+
+@dataclass(frozen=True, eq=False)
+class Site:
+    """A connection site on a part.
+
+    :param name: full IKEA name, e.g. ``"leg-table,0,90,180,270,conn_site1"``.
+    :param pose: (4, 4) pose of the site frame in the part frame.
+    :param group: group pair such as ``"leg-table"``; a site matches one whose group is the
+        reverse (``"table-leg"``).
+    :param angles: allowed relative angles (degrees) listed in the name; informative only.
+    :param is_fake: distractor site added to pad a part to a fixed number of sites.
+    """
+
+    name: str
+    pose: np.ndarray
+    group: str
+    angles: tuple[float, ...] = ()
+    is_fake: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "pose", _frozen(self.pose, (4, 4), f"site {self.name!r} pose"))
+
+    @classmethod
+    def from_name(cls, name: str, pose: np.ndarray, is_fake: bool | None = None) -> Site:
+        group, angles, fake = parse_site_name(name)
+        return cls(name, pose, group, angles, fake if is_fake is None else is_fake)
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.pose[:3, 3]
+
+    def label_matches(self, other: Site) -> bool:
+        """Label ground truth: real sites whose group pairs are each other's reverse."""
+        if self.is_fake or other.is_fake:
+            return False
+        return self.group == reverse_group(other.group) and other.group == reverse_group(self.group)
+
+
+@dataclass(frozen=True, eq=False)
+class Part:
+    """A rigid part.
+
+    :param name: body name, unique in its furniture (e.g. ``"4_part4"``).
+    :param mesh: triangle mesh in the part frame, metres.
+    :param target_pose: (4, 4) pose of the part in the assembled furniture.
+    :param sites: the part's connection sites, in a stable order (real ones first, as read).
+    """
+
+    name: str
+    mesh: trimesh.Trimesh
+    target_pose: np.ndarray
+    sites: tuple[Site, ...] = field(default_factory=tuple)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(
+            self, "target_pose", _frozen(self.target_pose, (4, 4), f"part {self.name!r} pose")
+        )
+        object.__setattr__(self, "sites", tuple(self.sites))
+        mesh = self.mesh.copy()
+        mesh.vertices.flags.writeable = False
+        mesh.faces.flags.writeable = False
+        object.__setattr__(self, "mesh", mesh)
+
+    @cached_property
+    def area(self) -> float:
+        """Surface area in square metres."""
+        return float(self.mesh.area)
+
+    @cached_property
+    def extents(self) -> np.ndarray:
+        """(3,) axis-aligned bounding-box size in the part frame."""
+        return np.ptp(np.asarray(self.mesh.vertices), axis=0)
+
+    @property
+    def n_real_sites(self) -> int:
+        return sum(not s.is_fake for s in self.sites)
+
+
+@dataclass(frozen=True, eq=False)
+class Furniture:
+    """A furniture: ordered parts, each with the same number of sites, and a seed part.
+
+    :param name: e.g. ``"table_lack_0825"``.
+    :param parts: parts in a stable order (the order of bodies in the XML).
+    :param seed: index of the seed part, where every assembly starts.
+    :param source: file it was read from, if any.
+    """
+
+    name: str
+    parts: tuple[Part, ...]
+    seed: int = 0
+    source: str | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "parts", tuple(self.parts))
+        if len(self.parts) < 2:
+            raise ValueError(f"furniture {self.name!r} needs at least 2 parts, has {len(self.parts)}")
+        names = [p.name for p in self.parts]
+        if len(set(names)) != len(names):
+            raise ValueError(f"furniture {self.name!r} has duplicate part names: {names}")
+        counts = {len(p.sites) for p in self.parts}
+        if len(counts) != 1:
+            raise ValueError(
+                f"furniture {self.name!r}: every part needs the same number of sites, got "
+                + ", ".join(f"{p.name}={len(p.sites)}" for p in self.parts)
+            )
+        if not 0 <= self.seed < len(self.parts):
+            raise ValueError(f"seed index {self.seed} out of range for {len(self.parts)} parts")
+
+    @property
+    def n_parts(self) -> int:
+        return len(self.parts)
+
+    @property
+    def sites_per_part(self) -> int:
+        return len(self.parts[0].sites)
+
+    @property
+    def part_names(self) -> list[str]:
+        return [p.name for p in self.parts]
+
+    @property
+    def seed_part(self) -> Part:
+        return self.parts[self.seed]
+
+    def part_index(self, name: str) -> int:
+        """Index of the part called ``name``; :class:`UnknownFurnitureError` lists the others."""
+        for i, part in enumerate(self.parts):
+            if part.name == name:
+                return i
+        raise UnknownFurnitureError(f"{self.name}/{name}", [f"{self.name}/{p.name}" for p in self.parts])
+
+    def with_seed(self, seed: int | str) -> Furniture:
+        """A copy with another seed part, given by index or part name."""
+        index = self.part_index(seed) if isinstance(seed, str) else int(seed)
+        return Furniture(self.name, self.parts, index, self.source)
+
+    def target_poses(self) -> np.ndarray:
+        """(N, 4, 4) target poses of all parts."""
+        return np.stack([p.target_pose for p in self.parts])
+
+    def assembled_mesh(self, poses: np.ndarray | None = None, parts: list[int] | None = None) -> trimesh.Trimesh:
+        """One mesh of the chosen parts (all by default) at ``poses`` (target poses by default)."""
+        poses = self.target_poses() if poses is None else poses
+        chosen = range(self.n_parts) if parts is None else parts
+        meshes = [self.parts[i].mesh.copy().apply_transform(poses[i]) for i in chosen]
+        return trimesh.util.concatenate(meshes)
+
+
+def largest_part(parts: tuple[Part, ...] | list[Part]) -> int:
+    """Index of the part with the largest surface area (the paper's seed); ties -> first."""
+    areas = [p.area for p in parts]
+    return int(np.argmax(areas))

@@ -1,0 +1,1 @@
+"""Pure geometry over numpy arrays: rigid transforms, sampling, registration, measures."""
