@@ -1,0 +1,187 @@
+"""Shape analysis of parts: fixed sample clouds, shape equivalence and self-symmetries.
+
+Used by the geometric ground truth (identical legs are interchangeable, a symmetric part
+may sit flipped, the seed's own symmetries give equivalent targets). Everything here is
+computed once per furniture from the meshes alone and cached by the caller.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from assemblerl.geometry.transforms import make_pose, transform_points
+
+
+@dataclass(frozen=True)
+class ShapeTolerance:
+    """Tolerances of the shape tests, relative to the part's bounding-box diagonal.
+
+    :param n_points: points sampled per part for the tests.
+    :param equivalence: two parts are the same shape when the symmetric mean nearest-
+        neighbour distance after the best principal-axes alignment is below this fraction.
+    :param symmetry: a rotation is a self-symmetry when it maps the part onto itself within
+        this fraction (same measure).
+    """
+
+    n_points: int = 500
+    n_reference: int = 20000
+    equivalence: float = 0.01
+    symmetry: float = 0.01
+
+
+def sample_part(mesh: trimesh.Trimesh, n: int, seed: int = 0) -> np.ndarray:
+    """(n, 3) area-weighted surface samples, deterministic for ``seed``."""
+    points, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return np.asarray(points, dtype=float)
+
+
+def mean_nn(a: np.ndarray, tree_b: cKDTree, cap: float = np.inf) -> float:
+    """Mean Euclidean distance from each point of ``a`` (n, 3) to its nearest point in b,
+    each distance truncated at ``cap`` (a far query is both slow and uninformative)."""
+    dist, _ = tree_b.query(a, distance_upper_bound=cap, workers=1)
+    return float(np.minimum(dist, cap).mean())
+
+
+def symmetric_mean_nn(a: np.ndarray, b: np.ndarray) -> float:
+    """max(mean NN a->b, mean NN b->a) of two (n, 3) clouds."""
+    return max(mean_nn(a, cKDTree(b)), mean_nn(b, cKDTree(a)))
+
+
+def principal_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centroid (3,), principal axes (3, 3) as columns (right-handed), eigenvalues (3,)
+    in decreasing order, of a cloud (n, 3)."""
+    centre = points.mean(axis=0)
+    cov = np.cov((points - centre).T)
+    vals, vecs = np.linalg.eigh(cov)
+    order = np.argsort(vals)[::-1]
+    vals, vecs = vals[order], vecs[:, order]
+    if np.linalg.det(vecs) < 0:
+        vecs[:, 2] *= -1
+    return centre, vecs, vals
+
+
+def _axis_rotations() -> list[np.ndarray]:
+    """The 24 proper rotations that permute and flip the coordinate axes."""
+    rots = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1, -1), repeat=3):
+            rot = np.zeros((3, 3))
+            rot[list(range(3)), list(perm)] = signs
+            if np.linalg.det(rot) > 0:
+                rots.append(rot)
+    return rots
+
+
+AXIS_ROTATIONS = _axis_rotations()
+
+
+def candidate_rotations(vals: np.ndarray, rel_tol: float = 0.05) -> list[np.ndarray]:
+    """Axis rotations (in a principal frame) compatible with the eigenvalues: permuting two
+    axes is only a candidate when their eigenvalues are within ``rel_tol``."""
+    out = []
+    for rot in AXIS_ROTATIONS:
+        perm = np.argmax(np.abs(rot), axis=1)
+        if np.all(np.abs(vals[perm] - vals) <= rel_tol * max(vals.max(), 1e-12)):
+            out.append(rot)
+    return out
+
+
+@dataclass(frozen=True)
+class PartCloud:
+    """Fixed samples of one part in its own frame: a sparse query set and a dense reference.
+
+    :param query: (n, 3) points used as queries.
+    :param reference: (m, 3) dense points whose KD-tree stands in for the surface.
+    """
+
+    query: np.ndarray
+    reference: np.ndarray
+    centre: np.ndarray = field(init=False)
+    radius: float = field(init=False)
+    diagonal: float = field(init=False)
+
+    @classmethod
+    def of(cls, mesh: trimesh.Trimesh, tol: ShapeTolerance, seed: int = 0) -> PartCloud:
+        return cls(sample_part(mesh, tol.n_points, seed), sample_part(mesh, tol.n_reference, seed + 1))
+
+    @property
+    def tree(self) -> cKDTree:
+        tree = self.__dict__.get("_tree")
+        if tree is None:
+            tree = cKDTree(self.reference)
+            object.__setattr__(self, "_tree", tree)
+        return tree
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "centre", self.reference.mean(axis=0))
+        radius = float(np.linalg.norm(self.reference - self.centre, axis=1).max())
+        object.__setattr__(self, "radius", radius)
+        object.__setattr__(self, "diagonal", float(np.linalg.norm(np.ptp(self.reference, axis=0))))
+
+
+def cloud_distance(
+    a: PartCloud, pose_a: np.ndarray, b: PartCloud, pose_b: np.ndarray, cap: float = np.inf
+) -> float:
+    """Symmetric truncated mean distance between part ``a`` at ``pose_a`` and part ``b`` at
+    ``pose_b``: the max of the mean NN distance of a's queries to b's surface and of b's
+    queries to a's, each point's distance truncated at ``cap``. Returns ``cap`` at once
+    when the two bounding spheres are farther apart than ``cap``."""
+    rel_ab = np.linalg.solve(pose_b, pose_a)  # a's frame -> b's frame
+    centre_a = rel_ab[:3, :3] @ a.centre + rel_ab[:3, 3]
+    if np.linalg.norm(centre_a - b.centre) - a.radius - b.radius > cap:
+        return float(cap)
+    d_ab = mean_nn(transform_points(rel_ab, a.query), b.tree, cap)
+    d_ba = mean_nn(transform_points(np.linalg.inv(rel_ab), b.query), a.tree, cap)
+    return max(d_ab, d_ba)
+
+
+def self_symmetries(cloud: PartCloud, tol: float) -> list[np.ndarray]:
+    """(4, 4) rigid transforms g in the part frame that map the part onto itself.
+
+    Candidates are the axis rotations of the principal frame about the centroid; the
+    identity is always first. ``tol`` is an absolute distance (metres).
+    """
+    centre, axes, vals = principal_frame(cloud.reference)
+    out = [np.eye(4)]
+    for rot in candidate_rotations(vals):
+        if np.allclose(rot, np.eye(3)):
+            continue
+        r_world = axes @ rot @ axes.T
+        g = make_pose(centre - r_world @ centre, r_world)
+        if cloud_distance(cloud, g, cloud, np.eye(4)) < tol:
+            out.append(g)
+    return out
+
+
+def same_shape(a: PartCloud, b: PartCloud, tol: float) -> bool:
+    """Whether two parts (each in its own frame) are the same shape up to a rigid motion,
+    within ``tol`` metres (symmetric mean distance after principal-axes alignment)."""
+    ca, axa, va = principal_frame(a.reference)
+    cb, axb, vb = principal_frame(b.reference)
+    if np.any(np.abs(np.sqrt(va) - np.sqrt(vb)) > 3 * tol + 0.05 * np.sqrt(va)):
+        return False
+    for rot in candidate_rotations(va):
+        r = axb @ rot @ axa.T  # a's principal frame onto b's
+        pose_a = make_pose(cb - r @ ca, r)
+        if cloud_distance(a, pose_a, b, np.eye(4)) < tol:
+            return True
+    return False
+
+
+def shape_classes(clouds: list[PartCloud], rel_tol: float) -> list[int]:
+    """Class label per part (the index of its first equal): same label, same shape."""
+    labels = [-1] * len(clouds)
+    for i in range(len(clouds)):
+        if labels[i] >= 0:
+            continue
+        labels[i] = i
+        for j in range(i + 1, len(clouds)):
+            tol = rel_tol * max(clouds[i].diagonal, clouds[j].diagonal)
+            if labels[j] < 0 and same_shape(clouds[i], clouds[j], tol):
+                labels[j] = i
+    return labels
