@@ -60,15 +60,21 @@ def count_correct_sequences(furniture: Furniture, truth: GroundTruth | None = No
     """Count every action sequence that assembles ``furniture`` correctly."""
     truth = truth or GroundTruth(furniture)
     n, s = furniture.n_parts, furniture.sites_per_part
+    site_poses = [[site.pose for site in part.sites] for part in furniture.parts]
+    site_inv = [[np.linalg.inv(p) for p in row] for row in site_poses]
     memo: dict[tuple, int] = {}
-    verdicts: dict[tuple, bool] = {}
 
-    def correct_step(state: AssemblyState) -> bool:
-        # the verdict depends on the new part's pose and the poses of the parts before it
-        key = _state_key(state)
-        if key not in verdicts:
-            verdicts[key] = truth.last_step_correct(state)
-        return verdicts[key]
+    def placement_ok(state: AssemblyState, action) -> bool:
+        # cheap pre-check on the memoised placement before building the next state
+        fixed, k, free, l = (
+            (action.i, action.k, action.j, action.l)
+            if state.in_assembly[action.i]
+            else (action.j, action.l, action.i, action.k)
+        )
+        pose = state.poses[fixed] @ site_poses[fixed][k] @ site_inv[free][l]
+        rel = np.linalg.solve(state.poses[state.seed], pose)
+        err, _ = truth.placement_error(free, rel)
+        return err <= truth.tolerance(free)
 
     def count(state: AssemblyState) -> int:
         if state.complete:
@@ -79,8 +85,10 @@ def count_correct_sequences(furniture: Furniture, truth: GroundTruth | None = No
         total = 0
         for index in np.flatnonzero(state.valid_mask(n, s)):
             action = decode(int(index), n, s)
+            if not placement_ok(state, action):
+                continue
             nxt, _ = state.apply(furniture, action)
-            if correct_step(nxt):
+            if truth.last_step_correct(nxt):
                 total += count(nxt)
         memo[key] = total
         return total

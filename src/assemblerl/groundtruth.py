@@ -50,7 +50,7 @@ class GroundTruthConfig:
     :param shape: tolerances of shape equivalence and symmetry detection.
     """
 
-    placement: float = 0.04
+    placement: float = 0.037
     cap: float = 0.25
     shape: ShapeTolerance = field(default_factory=ShapeTolerance)
 
@@ -80,6 +80,7 @@ class GroundTruth:
         self.classes = shape_classes(self.clouds, tol.equivalence)
         seed_cloud = self.clouds[furniture.seed]
         self.seed_symmetries = self_symmetries(seed_cloud, tol.symmetry * seed_cloud.diagonal)
+        self._memo: dict[tuple, tuple[float, int]] = {}
         self._targets = furniture.target_poses()
         t_seed_inv = np.linalg.inv(self._targets[furniture.seed])
         # target poses of every part relative to the seed, one set per seed symmetry
@@ -94,7 +95,15 @@ class GroundTruth:
 
     def placement_error(self, part: int, relative_pose: np.ndarray) -> tuple[float, int]:
         """Smallest surface distance of ``part`` at ``relative_pose`` (its pose relative to
-        the seed) to any equivalent target slot under any seed symmetry, and that slot."""
+        the seed) to any equivalent target slot under any seed symmetry, and that slot.
+        Memoised on (part, pose rounded to 1e-6): exhaustive counting asks again and again."""
+        key = (part, np.round(relative_pose, 6).tobytes())
+        hit = self._memo.get(key)
+        if hit is None:
+            hit = self._memo[key] = self._placement_error(part, relative_pose)
+        return hit
+
+    def _placement_error(self, part: int, relative_pose: np.ndarray) -> tuple[float, int]:
         best, slot = np.inf, -1
         cloud = self.clouds[part]
         cap = self.config.cap * cloud.diagonal

@@ -1,0 +1,125 @@
+"""The ``assemblerl`` command line (typer)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from assemblerl.errors import AssemblerlError
+from assemblerl.furniture.library import DEFAULT_FURNITURE, list_furniture, load_furniture
+from assemblerl.furniture.mjcf import DEFAULT_SITES_PER_PART
+
+app = typer.Typer(help="Learn to assemble furniture from their point clouds (AssembleRL).",
+                  no_args_is_help=True, pretty_exceptions_enable=False)
+library_app = typer.Typer(help="Furniture libraries: the procedural default or a folder of IKEA XMLs.",
+                          no_args_is_help=True)
+app.add_typer(library_app, name="library")
+console = Console(width=110)
+
+LibraryOpt = Annotated[
+    Optional[Path],  # noqa: UP045 - typer needs Optional here on Python 3.10
+    typer.Option("--library", "-l", help="Folder of IKEA-format XMLs (default: procedural library)."),
+]
+SitesOpt = Annotated[int, typer.Option("--sites-per-part", help="Sites per part (distractors pad).")]
+
+
+def _fail(exc: Exception) -> None:
+    console.print(f"[red]error:[/red] {exc}")
+    raise typer.Exit(2)
+
+
+@library_app.command("list")
+def library_list(library: LibraryOpt = None) -> None:
+    """List the furniture of a library."""
+    try:
+        names = list_furniture(library)
+    except (AssemblerlError, FileNotFoundError) as exc:
+        _fail(exc)
+    where = str(library) if library else "procedural library (embedded default)"
+    console.print(f"{len(names)} furniture in {where}:")
+    for name in names:
+        console.print(f"  {name}")
+
+
+@library_app.command("show")
+def library_show(
+    name: Annotated[str, typer.Argument(help="Furniture name (or path to an XML file).")] = DEFAULT_FURNITURE,
+    library: LibraryOpt = None,
+    sites_per_part: SitesOpt = DEFAULT_SITES_PER_PART,
+    count: Annotated[bool, typer.Option(help="Count correct sequences exhaustively.")] = True,
+) -> None:
+    """Parts, sites per part, seed and combinatorial complexity of one furniture."""
+    from assemblerl.complexity import count_correct_sequences, n_sequences
+    from assemblerl.groundtruth import GroundTruth
+
+    try:
+        furniture = load_furniture(name, library, sites_per_part)
+    except (AssemblerlError, FileNotFoundError) as exc:
+        _fail(exc)
+    truth = GroundTruth(furniture)
+    table = Table(title=f"{furniture.name} ({furniture.n_parts} parts)")
+    for col in ("#", "part", "real sites", "fake sites", "area m2", "size m", "shape class"):
+        table.add_column(col)
+    for i, part in enumerate(furniture.parts):
+        label = part.name + (" (seed)" if i == furniture.seed else "")
+        size = "x".join(f"{v:.2f}" for v in part.extents)
+        fake = len(part.sites) - part.n_real_sites
+        table.add_row(str(i), label, str(part.n_real_sites), str(fake), f"{part.area:.4f}", size,
+                      furniture.parts[truth.classes[i]].name)
+    console.print(table)
+    console.print(f"seed part: {furniture.seed_part.name} (symmetries found: {len(truth.seed_symmetries)})")
+    total = n_sequences(furniture.n_parts, furniture.sites_per_part)
+    if count:
+        result = count_correct_sequences(furniture, truth)
+        console.print(f"combinatorial complexity: {result.correct:,} / {total:,} correct sequences "
+                      f"(ratio {result.ratio:.3g}, {result.states:,} states searched)")
+    else:
+        console.print(f"all action sequences: {total:,}")
+
+
+@app.command()
+def render(
+    name: Annotated[str, typer.Argument(help="Furniture name (or path to an XML file).")] = DEFAULT_FURNITURE,
+    out: Annotated[Path, typer.Option("--out", "-o", help="PNG file to write.")] = Path("furniture.png"),
+    library: LibraryOpt = None,
+    sites_per_part: SitesOpt = DEFAULT_SITES_PER_PART,
+    sites: Annotated[bool, typer.Option(help="Mark connection sites.")] = True,
+) -> None:
+    """Picture of the assembled furniture, parts coloured and sites marked."""
+    from assemblerl.render import render_furniture
+
+    try:
+        furniture = load_furniture(name, library, sites_per_part)
+    except (AssemblerlError, FileNotFoundError) as exc:
+        _fail(exc)
+    path = render_furniture(furniture, out, show_sites=sites)
+    console.print(f"wrote {path}")
+
+
+@app.command("export")
+def export(
+    name: Annotated[str, typer.Argument(help="Furniture name.")] = DEFAULT_FURNITURE,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder to write the XML + STLs into.")] = Path("."),
+    library: LibraryOpt = None,
+    sites_per_part: SitesOpt = DEFAULT_SITES_PER_PART,
+) -> None:
+    """Export a furniture (e.g. a procedural one) to the IKEA XML + STL format."""
+    from assemblerl.furniture.export import export_mjcf
+
+    try:
+        furniture = load_furniture(name, library, sites_per_part)
+    except (AssemblerlError, FileNotFoundError) as exc:
+        _fail(exc)
+    console.print(f"wrote {export_mjcf(furniture, out)}")
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,60 @@
+"""Finding furniture by name: the procedural library (default) or a folder of IKEA XMLs.
+
+``library=None`` means the embedded procedural library (names ``proc_<family>_s<seed>``);
+any folder holding ``<name>.xml`` files in the IKEA format is a library too, e.g.
+``../shared/furniture/assemblerl``. A path to an XML file is accepted as a name.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from assemblerl.errors import UnknownFurnitureError
+from assemblerl.furniture import procedural
+from assemblerl.furniture.mjcf import DEFAULT_SITES_PER_PART, load_mjcf
+from assemblerl.furniture.model import Furniture
+
+DEFAULT_FURNITURE = procedural.DEFAULT_FURNITURE
+
+
+def list_furniture(library: str | Path | None = None) -> list[str]:
+    """Names of the furniture in ``library`` (sorted; the procedural ones by default)."""
+    if library is None:
+        return procedural.default_library_names()
+    folder = Path(library)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"library folder {str(folder)!r} does not exist")
+    return sorted(p.stem for p in folder.glob("*.xml"))
+
+
+def furniture_path(name: str, library: str | Path | None) -> Path | None:
+    """The XML file of ``name`` (None for a procedural name without a library)."""
+    if name.endswith(".xml") and Path(name).is_file():
+        return Path(name)
+    if library is None:
+        return None
+    path = Path(library) / f"{name}.xml"
+    if not path.is_file():
+        raise UnknownFurnitureError(name, list_furniture(library))
+    return path
+
+
+def load_furniture(
+    name: str = DEFAULT_FURNITURE,
+    library: str | Path | None = None,
+    sites_per_part: int = DEFAULT_SITES_PER_PART,
+    seed: int | str | None = None,
+) -> Furniture:
+    """Load a furniture by name.
+
+    :param name: a name in ``library``, or a path to an XML file.
+    :param library: folder of IKEA XMLs; ``None`` for the procedural library.
+    :param sites_per_part: sites per part (distractors pad the real ones).
+    :param seed: seed part (name or index); default the largest part.
+    :raises UnknownFurnitureError: listing the known names.
+    """
+    path = furniture_path(name, library)
+    if path is None:
+        furniture = procedural.from_name(name, sites_per_part)
+        return furniture if seed is None else furniture.with_seed(seed)
+    return load_mjcf(path, sites_per_part=sites_per_part, seed=seed)

@@ -1,0 +1,92 @@
+"""Pictures of furniture and assemblies with matplotlib (no screen needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
+
+from assemblerl.furniture.model import Furniture  # noqa: E402
+
+PALETTE = plt.get_cmap("tab10").colors + plt.get_cmap("Set2").colors
+
+
+def _simplified(part, max_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    mesh = part.mesh
+    faces = np.asarray(mesh.faces)
+    if len(faces) > max_faces:  # keep a random but fixed subset so big meshes stay light
+        keep = np.random.default_rng(0).choice(len(faces), max_faces, replace=False)
+        faces = faces[np.sort(keep)]
+    return np.asarray(mesh.vertices), faces
+
+
+def draw_assembly(
+    ax,
+    furniture: Furniture,
+    poses: np.ndarray | None = None,
+    parts: list[int] | None = None,
+    show_sites: bool = True,
+    max_faces: int = 20000,
+    highlight: int | None = None,
+) -> None:
+    """Draw parts (all by default) at ``poses`` (target by default) on a 3-D axis."""
+    poses = furniture.target_poses() if poses is None else poses
+    chosen = range(furniture.n_parts) if parts is None else parts
+    corners = []
+    for i in chosen:
+        part = furniture.parts[i]
+        vertices, faces = _simplified(part, max_faces)
+        world = vertices @ poses[i][:3, :3].T + poses[i][:3, 3]
+        color = PALETTE[i % len(PALETTE)]
+        alpha = 0.9 if highlight in (None, i) else 0.35
+        poly = Poly3DCollection(world[faces], facecolor=color, edgecolor="none", alpha=alpha)
+        ax.add_collection3d(poly)
+        corners.append(world.min(0))
+        corners.append(world.max(0))
+        if show_sites:
+            for site in part.sites:
+                p = poses[i] @ site.pose
+                marker, size = ("x", 16) if site.is_fake else ("o", 30)
+                ax.scatter(*p[:3, 3], color="black" if not site.is_fake else "dimgrey",
+                           marker=marker, s=size, depthshade=False)
+    lo, hi = np.min(corners, axis=0), np.max(corners, axis=0)
+    centre, half = (lo + hi) / 2, (hi - lo).max() / 2 * 1.05
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_zlim(centre[2] - half, centre[2] + half)
+    ax.set_box_aspect((1, 1, 1))
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+
+
+def render_furniture(furniture: Furniture, out: str | Path, show_sites: bool = True) -> Path:
+    """Save a picture of the assembled furniture: parts coloured, sites marked
+    (dots: real sites, crosses: distractors), the seed named in the legend."""
+    fig = plt.figure(figsize=(9, 7), dpi=110)
+    ax = fig.add_subplot(111, projection="3d")
+    draw_assembly(ax, furniture, show_sites=show_sites)
+    ax.view_init(elev=22, azim=-60)
+    handles = [
+        plt.Line2D([], [], color=PALETTE[i % len(PALETTE)], lw=8,
+                   label=p.name + ("  (seed)" if i == furniture.seed else ""))
+        for i, p in enumerate(furniture.parts)
+    ]
+    if show_sites:
+        handles.append(plt.Line2D([], [], color="black", marker="o", ls="", label="real site"))
+        handles.append(plt.Line2D([], [], color="grey", marker="x", ls="", label="distractor site"))
+    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8)
+    ax.set_title(f"{furniture.name}: {furniture.n_parts} parts, {furniture.sites_per_part} sites each")
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(out)
+    return out

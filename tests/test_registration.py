@@ -1,0 +1,247 @@
+"""Rigid fit, ICP (Open3D semantics) and the pose-independent multi-start registration."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from assemblerl.geometry.registration import (
+    ICPConfig,
+    MultiStartConfig,
+    TargetIndex,
+    icp,
+    rigid_fit,
+    robust_register,
+)
+from assemblerl.geometry.sampling import PartSampler
+from assemblerl.geometry.transforms import (
+    invert_pose,
+    is_rigid,
+    make_pose,
+    random_pose,
+    transform_points,
+)
+
+
+def _small_pose(rng: np.random.Generator, degrees: float, shift: float) -> np.ndarray:
+    axis = rng.normal(size=3)
+    rot = Rotation.from_rotvec(np.deg2rad(degrees) * axis / np.linalg.norm(axis)).as_matrix()
+    return make_pose(rng.uniform(-shift, shift, 3), rot)
+
+
+def _asymmetric_blob(rng: np.random.Generator, n: int = 400) -> np.ndarray:
+    """Anisotropic Gaussian blob plus an off-centre lump: no rotational symmetry."""
+    blob = rng.normal(size=(n, 3)) * [0.3, 0.15, 0.06]
+    lump = rng.normal(size=(n // 4, 3)) * 0.03 + [0.25, 0.1, 0.05]
+    return np.vstack([blob, lump])
+
+
+def _naive_icp(src, target, config, init):
+    """Open3D's loop written plainly: a full tree query at every iteration."""
+    tree = cKDTree(target)
+    pose = init.copy()
+    moved = transform_points(pose, src)
+    dist, index = tree.query(moved)
+    inlier = dist <= config.max_correspondence_distance
+    fitness, rmse = inlier.mean(), np.sqrt(np.mean(dist[inlier] ** 2))
+    for n in range(1, config.max_iterations + 1):
+        pose = rigid_fit(moved[inlier], target[index[inlier]]) @ pose
+        moved = transform_points(pose, src)
+        dist, index = tree.query(moved)
+        inlier = dist <= config.max_correspondence_distance
+        new = inlier.mean(), np.sqrt(np.mean(dist[inlier] ** 2))
+        done = abs(new[0] - fitness) < config.relative_fitness and abs(new[1] - rmse) < (
+            config.relative_rmse
+        )
+        fitness, rmse = new
+        if done:
+            return pose, n
+    return pose, config.max_iterations
+
+
+# ----------------------------------------------------------------------------- rigid_fit
+
+
+def test_rigid_fit_exact_on_random_data() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        src = rng.normal(size=(50, 3))
+        pose = random_pose(rng, 2.0)
+        np.testing.assert_allclose(rigid_fit(src, transform_points(pose, src)), pose, atol=1e-10)
+
+
+def test_rigid_fit_ignores_zero_weights() -> None:
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(40, 3))
+    pose = random_pose(rng)
+    dst = transform_points(pose, src)
+    dst[:10] += rng.normal(size=(10, 3))  # outliers
+    weights = np.r_[np.zeros(10), np.ones(30)]
+    np.testing.assert_allclose(rigid_fit(src, dst, weights), pose, atol=1e-10)
+    np.testing.assert_array_equal(rigid_fit(src, dst, np.zeros(40)), np.eye(4))
+
+
+def test_rigid_fit_reflection_cases() -> None:
+    rng = np.random.default_rng(2)
+    # coplanar points: the SVD alone may return a reflection; the rotation must be exact
+    planar = np.c_[rng.normal(size=(30, 2)), np.zeros(30)]
+    for _ in range(5):
+        pose = random_pose(rng)
+        fit = rigid_fit(planar, transform_points(pose, planar))
+        assert is_rigid(fit)
+        np.testing.assert_allclose(fit, pose, atol=1e-10)
+    # mirrored data: no rotation fits exactly; the result is the best proper rotation
+    src = rng.normal(size=(30, 3)) * [1.0, 0.5, 0.2]
+    dst = src * [1.0, 1.0, -1.0]
+    fit = rigid_fit(src, dst)
+    assert is_rigid(fit)
+    best, _ = Rotation.align_vectors(dst - dst.mean(0), src - src.mean(0))
+    cost = np.sum((transform_points(fit, src) - dst) ** 2)
+    best_cost = np.sum(((src - src.mean(0)) @ best.as_matrix().T + dst.mean(0) - dst) ** 2)
+    assert cost == pytest.approx(best_cost, rel=1e-9)
+
+
+def test_rigid_fit_rejects_bad_shapes() -> None:
+    with pytest.raises(ValueError):
+        rigid_fit(np.zeros((5, 3)), np.zeros((4, 3)))
+    with pytest.raises(ValueError):
+        rigid_fit(np.zeros((5, 2)), np.zeros((5, 2)))
+    with pytest.raises(ValueError):
+        rigid_fit(np.zeros((5, 3)), np.zeros((5, 3)), np.ones(4))
+    with pytest.raises(ValueError):
+        rigid_fit(np.zeros((5, 3)), np.zeros((5, 3)), -np.ones(5))
+
+
+# ----------------------------------------------------------------------------- icp
+
+
+def test_icp_recovers_small_random_transforms() -> None:
+    rng = np.random.default_rng(3)
+    target = _asymmetric_blob(rng)
+    tree = cKDTree(target)
+    for _ in range(5):
+        pose = _small_pose(rng, 8.0, 0.03)
+        source = transform_points(invert_pose(pose), target)
+        result = icp(source, tree, target)
+        np.testing.assert_allclose(result.transformation, pose, atol=1e-6)
+        assert result.converged and result.fitness == 1.0 and result.inlier_rmse < 1e-6
+        np.testing.assert_allclose(result.distances, 0.0, atol=1e-6)
+
+
+def test_icp_anderson_reaches_the_same_transform() -> None:
+    rng = np.random.default_rng(4)
+    target = _asymmetric_blob(rng)
+    pose = _small_pose(rng, 8.0, 0.03)
+    source = transform_points(invert_pose(pose), target)
+    result = icp(source, cKDTree(target), target, ICPConfig(anderson=5))
+    np.testing.assert_allclose(result.transformation, pose, atol=1e-6)
+
+
+@pytest.mark.parametrize("max_distance", [5.0, 0.05])
+def test_icp_matches_plain_open3d_loop(max_distance: float) -> None:
+    # noisy, differently sampled clouds: the cached neighbour search must give exactly
+    # the iterates of the plain loop (same poses, same number of iterations)
+    rng = np.random.default_rng(5)
+    target = _asymmetric_blob(rng, 600)
+    source = transform_points(_small_pose(rng, 10.0, 0.05), _asymmetric_blob(rng, 500))
+    config = ICPConfig(max_correspondence_distance=max_distance)
+    init = _small_pose(rng, 3.0, 0.01)
+    result = icp(source, cKDTree(target), target, config, init)
+    pose, n_iterations = _naive_icp(source, target, config, init)
+    assert result.n_iterations == n_iterations
+    np.testing.assert_allclose(result.transformation, pose, atol=1e-10)
+    moved = transform_points(result.transformation, source)
+    np.testing.assert_allclose(result.distances, cKDTree(target).query(moved)[0], atol=1e-12)
+
+
+def test_icp_init_and_zero_iterations() -> None:
+    rng = np.random.default_rng(6)
+    target = _asymmetric_blob(rng)
+    pose = _small_pose(rng, 5.0, 0.02)
+    source = transform_points(invert_pose(pose), target)
+    result = icp(source, cKDTree(target), target, ICPConfig(max_iterations=0), pose)
+    np.testing.assert_array_equal(result.transformation, pose)
+    assert result.n_iterations == 0 and not result.converged
+    assert result.inlier_rmse < 1e-12
+
+
+def test_icp_rejects_bad_input() -> None:
+    target = np.random.default_rng(7).normal(size=(20, 3))
+    tree = cKDTree(target)
+    with pytest.raises(ValueError):
+        icp(target[:, :2], tree, target)
+    with pytest.raises(ValueError):
+        icp(target, cKDTree(target[:10]), target)
+    with pytest.raises(ValueError):
+        icp(target, tree, target, init=np.eye(3))
+    with pytest.raises(ValueError):
+        ICPConfig(max_correspondence_distance=0.0)
+    with pytest.raises(ValueError):
+        MultiStartConfig(n_refine=20)
+
+
+# ----------------------------------------------------------------------------- robust
+
+
+@pytest.fixture(scope="module")
+def chair() -> tuple[np.ndarray, np.ndarray, cKDTree, TargetIndex]:
+    """A chair-like target of boxes (seat, back, four legs, a front bar) sampled with
+    part labels: (points, labels, tree, index)."""
+    boxes = [  # extents, centre
+        ((0.50, 0.42, 0.03), (0.0, 0.0, 0.45)),  # 0 seat
+        ((0.50, 0.03, 0.38), (0.0, -0.195, 0.65)),  # 1 back
+        ((0.10, 0.03, 0.08), (0.15, -0.17, 0.52)),  # 2 small block on the back: asymmetry
+    ]
+    boxes += [((0.04, 0.04, 0.435), (x, y, 0.2175)) for x in (-0.23, 0.23) for y in (-0.19, 0.19)]
+    boxes.append(((0.42, 0.03, 0.03), (0.0, 0.19, 0.15)))  # front bar
+    meshes = [trimesh.creation.box(extents) for extents, _ in boxes]
+    poses = np.stack([make_pose(centre) for _, centre in boxes])
+    points, labels = PartSampler(meshes).sample_labeled(range(len(boxes)), poses, 3000, seed=0)
+    tree = cKDTree(points)
+    return points, labels, tree, TargetIndex.build(points, tree)
+
+
+def test_robust_register_recovers_large_rotations(chair) -> None:
+    target, _, tree, index = chair
+    rng = np.random.default_rng(8)
+    for _ in range(2):
+        pose = random_pose(rng, 1.0)  # any rotation, up to 1 m away
+        source = transform_points(pose, target)
+        result = robust_register(source, tree, target, index=index)
+        np.testing.assert_allclose(result.transformation, invert_pose(pose), atol=1e-6)
+
+
+def test_robust_register_puts_a_part_on_its_place(chair) -> None:
+    # the seat and back alone (a partial assembly) must land on the seat and back
+    target, labels, tree, index = chair
+    partial = target[np.isin(labels, [0, 1, 2])]
+    rng = np.random.default_rng(9)
+    pose = random_pose(rng, 1.0)
+    result = robust_register(transform_points(pose, partial), tree, target, index=index)
+    np.testing.assert_allclose(result.transformation, invert_pose(pose), atol=1e-6)
+    assert result.score < 1e-6
+
+
+def test_robust_register_does_not_depend_on_the_initial_pose(chair) -> None:
+    target, labels, tree, index = chair
+    rng = np.random.default_rng(10)
+    part = target[labels <= 2] + rng.normal(size=(int(np.sum(labels <= 2)), 3)) * 0.002
+    registered = []
+    for _ in range(2):
+        pose = random_pose(rng, 1.0)
+        result = robust_register(transform_points(pose, part), tree, target, index=index)
+        registered.append(transform_points(result.transformation @ pose, part))
+    np.testing.assert_allclose(registered[0], registered[1], atol=1e-4)
+
+
+def test_target_index_is_an_approximate_nearest_neighbour(chair) -> None:
+    target, _, tree, index = chair
+    query = np.random.default_rng(11).uniform(target.min(0), target.max(0), (500, 3))
+    approx, nearest = index.query(query)
+    exact = tree.query(query)[0]
+    np.testing.assert_allclose(approx, np.linalg.norm(query - target[nearest], axis=1))
+    assert np.all(approx >= exact - 1e-12)
+    assert np.all(approx <= exact + 2 * np.sqrt(3) * index.spacing)
