@@ -80,13 +80,23 @@ def _cases(n: int, rng: np.random.Generator) -> list[tuple[str, Callable[[], obj
     result = icp(source, tree, target)
     partial = transform_points(result.transformation, source)
     cases.append(("compute_measures", lambda: compute_measures(partial, target, tree), ""))
-    cases.append(("compute_measures (ICP distances)", lambda: compute_measures(
-        partial, target, tree, partial_to_target=result.distances), ""))
+    cases.append(
+        (
+            "compute_measures (ICP distances)",
+            lambda: compute_measures(partial, target, tree, partial_to_target=result.distances),
+            "",
+        )
+    )
     far = transform_points(random_pose(rng, 1.0), source0)
     robust = robust_register(far, tree, target, index=index)
     note = f"rmse {1e3 * robust.inlier_rmse:.2f} mm"
-    cases.append(("robust_register (random pose)",
-                  lambda: robust_register(far, tree, target, index=index), note))
+    cases.append(
+        (
+            "robust_register (random pose)",
+            lambda: robust_register(far, tree, target, index=index),
+            note,
+        )
+    )
     return cases
 
 

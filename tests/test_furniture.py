@@ -6,11 +6,11 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import IKEA, PAPER, PAPER_NAMES, needs_shared
 
 from assemblerl.errors import FurnitureFormatError, UnknownFurnitureError
 from assemblerl.furniture.library import list_furniture, load_furniture
 from assemblerl.furniture.mjcf import load_mjcf
+from conftest import IKEA, PAPER, PAPER_NAMES, needs_shared
 
 
 @needs_shared
@@ -68,7 +68,9 @@ def test_lack_structure(lack):
         if part is top:
             continue
         # each leg ends under a corner of the top: its upper end lies within 3 cm of it
-        leg_world = np.asarray(part.mesh.vertices) @ part.target_pose[:3, :3].T + part.target_pose[:3, 3]
+        leg_world = (
+            np.asarray(part.mesh.vertices) @ part.target_pose[:3, :3].T + part.target_pose[:3, 3]
+        )
         rel = leg_world - top.target_pose[:3, 3]
         upper = rel[rel[:, 2] > rel[:, 2].max() - 0.01]
         xy = np.abs(upper[:, :2]).mean(axis=0)
@@ -128,8 +130,12 @@ def test_small_file_loads(folder):
     [
         (lambda s: s.replace("</mujoco>", ""), "malformed XML"),
         (lambda s: s.replace('file="two/a.stl"', 'file="two/missing.stl"'), "missing.stl"),
-        (lambda s: s.replace('<geom type="mesh" mesh="a"/>\n      <site name="y', '<site name="y'),
-         "'p1'> has no geometry"),
+        (
+            lambda s: s.replace(
+                '<geom type="mesh" mesh="a"/>\n      <site name="y', '<site name="y'
+            ),
+            "'p1'> has no geometry",
+        ),
         (lambda s: s.replace('quat="1 0 0 0"', 'quat="1 0 zero 0"'), "quat"),
         (lambda s: s.replace('mesh="a"/>', 'mesh="b"/>', 1), "mesh 'b'"),
         (lambda s: s.replace("<mujoco", "<robot").replace("</mujoco>", "</robot>"), "<robot>"),
@@ -144,13 +150,15 @@ def test_bad_files_raise_typed_errors(folder, edit, match):
 
 def test_empty_mesh_is_an_error(folder):
     (folder / "two" / "a.stl").write_bytes(b"")
-    with pytest.raises(FurnitureFormatError, match="a.stl"):
+    with pytest.raises(FurnitureFormatError, match=r"a\.stl"):
         load_mjcf(folder / "two.xml")
 
 
 def test_too_many_real_sites(folder):
     sites = "".join(f'<site name="x-y,conn_site{i}" pos="0 0 0"/>' for i in range(7))
-    (folder / "two.xml").write_text(GOOD.replace('<site name="x-y,conn_site1" pos="0 0 0.5"/>', sites))
+    (folder / "two.xml").write_text(
+        GOOD.replace('<site name="x-y,conn_site1" pos="0 0 0.5"/>', sites)
+    )
     with pytest.raises(FurnitureFormatError, match="sites_per_part=7"):
         load_mjcf(folder / "two.xml")
     assert load_mjcf(folder / "two.xml", sites_per_part=7).sites_per_part == 7

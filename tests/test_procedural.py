@@ -57,8 +57,9 @@ def real_pairs(furniture: Furniture) -> list[tuple[tuple[int, int], tuple[int, i
     pairs = []
     for n, a in enumerate(real):
         for b in real[n + 1 :]:
-            if a[0] != b[0] and np.allclose(world_frame(furniture, *a), world_frame(furniture, *b),
-                                            atol=1e-9, rtol=0):
+            if a[0] != b[0] and np.allclose(
+                world_frame(furniture, *a), world_frame(furniture, *b), atol=1e-9, rtol=0
+            ):
                 pairs.append((a, b))
     return pairs
 

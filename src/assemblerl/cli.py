@@ -13,18 +13,27 @@ from assemblerl.errors import AssemblerlError
 from assemblerl.furniture.library import DEFAULT_FURNITURE, list_furniture, load_furniture
 from assemblerl.furniture.mjcf import DEFAULT_SITES_PER_PART
 
-app = typer.Typer(help="Learn to assemble furniture from their point clouds (AssembleRL).",
-                  no_args_is_help=True, pretty_exceptions_enable=False)
-library_app = typer.Typer(help="Furniture libraries: the procedural default or a folder of IKEA XMLs.",
-                          no_args_is_help=True)
+app = typer.Typer(
+    help="Learn to assemble furniture from their point clouds (AssembleRL).",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
+library_app = typer.Typer(
+    help="Furniture libraries: the procedural default or a folder of IKEA XMLs.",
+    no_args_is_help=True,
+)
 app.add_typer(library_app, name="library")
 console = Console(width=110)
 
 LibraryOpt = Annotated[
     Optional[Path],  # noqa: UP045 - typer needs Optional here on Python 3.10
-    typer.Option("--library", "-l", help="Folder of IKEA-format XMLs (default: procedural library)."),
+    typer.Option(
+        "--library", "-l", help="Folder of IKEA-format XMLs (default: procedural library)."
+    ),
 ]
-SitesOpt = Annotated[int, typer.Option("--sites-per-part", help="Sites per part (distractors pad).")]
+SitesOpt = Annotated[
+    int, typer.Option("--sites-per-part", help="Sites per part (distractors pad).")
+]
 
 
 def _fail(exc: Exception) -> None:
@@ -47,7 +56,9 @@ def library_list(library: LibraryOpt = None) -> None:
 
 @library_app.command("show")
 def library_show(
-    name: Annotated[str, typer.Argument(help="Furniture name (or path to an XML file).")] = DEFAULT_FURNITURE,
+    name: Annotated[
+        str, typer.Argument(help="Furniture name (or path to an XML file).")
+    ] = DEFAULT_FURNITURE,
     library: LibraryOpt = None,
     sites_per_part: SitesOpt = DEFAULT_SITES_PER_PART,
     count: Annotated[bool, typer.Option(help="Count correct sequences exhaustively.")] = True,
@@ -68,23 +79,38 @@ def library_show(
         label = part.name + (" (seed)" if i == furniture.seed else "")
         size = "x".join(f"{v:.2f}" for v in part.extents)
         fake = len(part.sites) - part.n_real_sites
-        table.add_row(str(i), label, str(part.n_real_sites), str(fake), f"{part.area:.4f}", size,
-                      furniture.parts[truth.classes[i]].name)
+        table.add_row(
+            str(i),
+            label,
+            str(part.n_real_sites),
+            str(fake),
+            f"{part.area:.4f}",
+            size,
+            furniture.parts[truth.classes[i]].name,
+        )
     console.print(table)
-    console.print(f"seed part: {furniture.seed_part.name} (symmetries found: {len(truth.seed_symmetries)})")
+    console.print(
+        f"seed part: {furniture.seed_part.name} (symmetries found: {len(truth.seed_symmetries)})"
+    )
     total = n_sequences(furniture.n_parts, furniture.sites_per_part)
     if count:
         result = count_correct_sequences(furniture, truth)
-        console.print(f"combinatorial complexity: {result.correct:,} / {total:,} correct sequences "
-                      f"(ratio {result.ratio:.3g}, {result.states:,} states searched)")
+        console.print(
+            f"combinatorial complexity: {result.correct:,} / {total:,} correct sequences "
+            f"(ratio {result.ratio:.3g}, {result.states:,} states searched)"
+        )
     else:
         console.print(f"all action sequences: {total:,}")
 
 
 @app.command()
 def render(
-    name: Annotated[str, typer.Argument(help="Furniture name (or path to an XML file).")] = DEFAULT_FURNITURE,
-    out: Annotated[Path, typer.Option("--out", "-o", help="PNG file to write.")] = Path("furniture.png"),
+    name: Annotated[
+        str, typer.Argument(help="Furniture name (or path to an XML file).")
+    ] = DEFAULT_FURNITURE,
+    out: Annotated[Path, typer.Option("--out", "-o", help="PNG file to write.")] = Path(
+        "furniture.png"
+    ),
     library: LibraryOpt = None,
     sites_per_part: SitesOpt = DEFAULT_SITES_PER_PART,
     sites: Annotated[bool, typer.Option(help="Mark connection sites.")] = True,
@@ -103,7 +129,9 @@ def render(
 @app.command("export")
 def export(
     name: Annotated[str, typer.Argument(help="Furniture name.")] = DEFAULT_FURNITURE,
-    out: Annotated[Path, typer.Option("--out", "-o", help="Folder to write the XML + STLs into.")] = Path("."),
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Folder to write the XML + STLs into.")
+    ] = Path("."),
     library: LibraryOpt = None,
     sites_per_part: SitesOpt = DEFAULT_SITES_PER_PART,
 ) -> None:

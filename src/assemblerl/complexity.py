@@ -66,7 +66,7 @@ def count_correct_sequences(furniture: Furniture, truth: GroundTruth | None = No
 
     def placement_ok(state: AssemblyState, action) -> bool:
         # cheap pre-check on the memoised placement before building the next state
-        fixed, k, free, l = (
+        fixed, k, free, l = (  # noqa: E741
             (action.i, action.k, action.j, action.l)
             if state.in_assembly[action.i]
             else (action.j, action.l, action.i, action.k)

@@ -117,7 +117,9 @@ class GroundTruth:
     def tolerance(self, part: int) -> float:
         return self.config.placement * self.clouds[part].diagonal
 
-    def judge_part(self, state: AssemblyState, part: int, earlier: list[int] | None = None) -> PartVerdict:
+    def judge_part(
+        self, state: AssemblyState, part: int, earlier: list[int] | None = None
+    ) -> PartVerdict:
         """Verdict on one attached part of ``state``: placed where an equivalent target part
         lies, and not on top of one of the ``earlier`` attached parts (two parts cannot
         fill one slot; e.g. a leg joined to an identical leg by the same site coincides
@@ -129,7 +131,10 @@ class GroundTruth:
         for other in earlier or ():
             if correct and self.classes[other] == self.classes[part]:
                 overlap = cloud_distance(
-                    self.clouds[part], state.poses[part], self.clouds[other], state.poses[other],
+                    self.clouds[part],
+                    state.poses[part],
+                    self.clouds[other],
+                    state.poses[other],
                     self.config.cap * self.clouds[part].diagonal,
                 )
                 correct = overlap > self.tolerance(part)
@@ -149,8 +154,10 @@ class GroundTruth:
 
     def label_correct(self, connection: Connection) -> bool:
         parts = self.furniture.parts
-        return parts[connection.fixed].sites[connection.site_fixed].label_matches(
-            parts[connection.free].sites[connection.site_free]
+        return (
+            parts[connection.fixed]
+            .sites[connection.site_fixed]
+            .label_matches(parts[connection.free].sites[connection.site_free])
         )
 
     def evaluate(self, state: AssemblyState) -> Evaluation:

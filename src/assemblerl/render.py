@@ -7,11 +7,11 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-from assemblerl.furniture.model import Furniture  # noqa: E402
+from assemblerl.furniture.model import Furniture
 
 PALETTE = plt.get_cmap("tab10").colors + plt.get_cmap("Set2").colors
 
@@ -52,8 +52,13 @@ def draw_assembly(
             for site in part.sites:
                 p = poses[i] @ site.pose
                 marker, size = ("x", 16) if site.is_fake else ("o", 30)
-                ax.scatter(*p[:3, 3], color="black" if not site.is_fake else "dimgrey",
-                           marker=marker, s=size, depthshade=False)
+                ax.scatter(
+                    *p[:3, 3],
+                    color="black" if not site.is_fake else "dimgrey",
+                    marker=marker,
+                    s=size,
+                    depthshade=False,
+                )
     lo, hi = np.min(corners, axis=0), np.max(corners, axis=0)
     centre, half = (lo + hi) / 2, (hi - lo).max() / 2 * 1.05
     ax.set_xlim(centre[0] - half, centre[0] + half)
@@ -73,15 +78,22 @@ def render_furniture(furniture: Furniture, out: str | Path, show_sites: bool = T
     draw_assembly(ax, furniture, show_sites=show_sites)
     ax.view_init(elev=22, azim=-60)
     handles = [
-        plt.Line2D([], [], color=PALETTE[i % len(PALETTE)], lw=8,
-                   label=p.name + ("  (seed)" if i == furniture.seed else ""))
+        plt.Line2D(
+            [],
+            [],
+            color=PALETTE[i % len(PALETTE)],
+            lw=8,
+            label=p.name + ("  (seed)" if i == furniture.seed else ""),
+        )
         for i, p in enumerate(furniture.parts)
     ]
     if show_sites:
         handles.append(plt.Line2D([], [], color="black", marker="o", ls="", label="real site"))
         handles.append(plt.Line2D([], [], color="grey", marker="x", ls="", label="distractor site"))
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8)
-    ax.set_title(f"{furniture.name}: {furniture.n_parts} parts, {furniture.sites_per_part} sites each")
+    ax.set_title(
+        f"{furniture.name}: {furniture.n_parts} parts, {furniture.sites_per_part} sites each"
+    )
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

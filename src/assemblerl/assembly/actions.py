@@ -71,7 +71,9 @@ def decode(index: int | np.integer, n_parts: int, sites_per_part: int = 6) -> Ac
             raise InvalidActionError(f"action index must be an integer, got {index!r}")
     index = int(index)
     if not 0 <= index < size:
-        raise InvalidActionError(f"action index {index} out of range [0, {size}) for {n_parts} parts")
+        raise InvalidActionError(
+            f"action index {index} out of range [0, {size}) for {n_parts} parts"
+        )
     s2 = sites_per_part * sites_per_part
     pair, rest = divmod(index, s2)
     k, l = divmod(rest, sites_per_part)  # noqa: E741

@@ -130,7 +130,9 @@ class AssemblyState:
         used = self.site_used.copy()
         used[fixed, s_fixed] = used[free, s_free] = True
         conn = Connection(fixed, s_fixed, free, s_free)
-        return AssemblyState(poses, in_assembly, used, (*self.connections, conn), self.seed), outcome
+        return AssemblyState(
+            poses, in_assembly, used, (*self.connections, conn), self.seed
+        ), outcome
 
     def valid_mask(self, n_parts: int, sites_per_part: int) -> np.ndarray:
         """(N (N - 1) / 2 * S^2,) bool mask of the valid (attaching) actions, in flat order."""

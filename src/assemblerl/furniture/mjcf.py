@@ -33,7 +33,9 @@ DEFAULT_SITES_PER_PART = 6
 _PRIMITIVES = ("box", "sphere", "cylinder", "capsule", "ellipsoid")
 
 
-def _floats(path: Path, element: ET.Element, attr: str, sizes: tuple[int, ...]) -> np.ndarray | None:
+def _floats(
+    path: Path, element: ET.Element, attr: str, sizes: tuple[int, ...]
+) -> np.ndarray | None:
     text = element.get(attr)
     if text is None:
         return None
@@ -41,7 +43,8 @@ def _floats(path: Path, element: ET.Element, attr: str, sizes: tuple[int, ...]) 
         values = np.array([float(v) for v in text.replace(",", " ").split()], dtype=float)
     except ValueError:
         raise FurnitureFormatError(
-            path, f"<{element.tag} name={element.get('name')!r}> {attr}={text!r} is not a list of numbers"
+            path,
+            f"<{element.tag} name={element.get('name')!r}> {attr}={text!r} is not numbers",
         ) from None
     if values.size not in sizes or not np.all(np.isfinite(values)):
         raise FurnitureFormatError(
@@ -69,7 +72,9 @@ def _local_pose(path: Path, element: ET.Element, degrees: bool) -> np.ndarray:
             axis = axis / np.linalg.norm(axis)
             rot = trimesh.transformations.rotation_matrix(angle, axis)[:3, :3]
     except (ValueError, ZeroDivisionError, FloatingPointError) as exc:
-        raise FurnitureFormatError(path, f"<{element.tag} name={element.get('name')!r}>: {exc}") from None
+        raise FurnitureFormatError(
+            path, f"<{element.tag} name={element.get('name')!r}>: {exc}"
+        ) from None
     return make_pose(pos, rot)
 
 
@@ -100,7 +105,9 @@ class _MeshAssets:
         for mesh in root.iter("mesh"):
             file = mesh.get("file")
             if not file:
-                raise FurnitureFormatError(path, f"<mesh name={mesh.get('name')!r}> has no file attribute")
+                raise FurnitureFormatError(
+                    path, f"<mesh name={mesh.get('name')!r}> has no file attribute"
+                )
             name = mesh.get("name") or Path(file).stem
             scale = _floats(path, mesh, "scale", (1, 3))
             scale = np.ones(3) if scale is None else np.broadcast_to(scale, (3,)).astype(float)
@@ -108,7 +115,9 @@ class _MeshAssets:
 
     def get(self, name: str, where: str) -> trimesh.Trimesh:
         if name not in self.entries:
-            raise FurnitureFormatError(self.path, f"{where} uses mesh {name!r}, not declared in <asset>")
+            raise FurnitureFormatError(
+                self.path, f"{where} uses mesh {name!r}, not declared in <asset>"
+            )
         if name not in self.cache:
             file, scale = self.entries[name]
             if not file.is_file():
@@ -129,7 +138,9 @@ def _primitive(path: Path, geom: ET.Element) -> trimesh.Trimesh:
     kind = geom.get("type", "sphere")
     size = _floats(path, geom, "size", (1, 2, 3))
     if size is None:
-        raise FurnitureFormatError(path, f"<geom name={geom.get('name')!r} type={kind!r}> has no size")
+        raise FurnitureFormatError(
+            path, f"<geom name={geom.get('name')!r} type={kind!r}> has no size"
+        )
     if kind == "box":
         return trimesh.creation.box(extents=2 * np.broadcast_to(size, (3,)))
     if kind == "sphere":
@@ -156,9 +167,13 @@ def _body_mesh(path: Path, body: ET.Element, assets: _MeshAssets, degrees: bool)
         for geom in geoms:
             visible = not (geom.get("name") or "").startswith("noviz")
             if geom.get("type", "sphere") in _PRIMITIVES and visible:
-                pieces.append(_primitive(path, geom).apply_transform(_local_pose(path, geom, degrees)))
+                pieces.append(
+                    _primitive(path, geom).apply_transform(_local_pose(path, geom, degrees))
+                )
     if not pieces:
-        raise FurnitureFormatError(path, f"<body name={name!r}> has no geometry (no mesh or visible geom)")
+        raise FurnitureFormatError(
+            path, f"<body name={name!r}> has no geometry (no mesh or visible geom)"
+        )
     return pieces[0] if len(pieces) == 1 else trimesh.util.concatenate(pieces)
 
 

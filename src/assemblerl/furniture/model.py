@@ -144,7 +144,9 @@ class Furniture:
     def __post_init__(self) -> None:
         object.__setattr__(self, "parts", tuple(self.parts))
         if len(self.parts) < 2:
-            raise ValueError(f"furniture {self.name!r} needs at least 2 parts, has {len(self.parts)}")
+            raise ValueError(
+                f"furniture {self.name!r} needs at least 2 parts, has {len(self.parts)}"
+            )
         names = [p.name for p in self.parts]
         if len(set(names)) != len(names):
             raise ValueError(f"furniture {self.name!r} has duplicate part names: {names}")
@@ -178,7 +180,9 @@ class Furniture:
         for i, part in enumerate(self.parts):
             if part.name == name:
                 return i
-        raise UnknownFurnitureError(f"{self.name}/{name}", [f"{self.name}/{p.name}" for p in self.parts])
+        raise UnknownFurnitureError(
+            f"{self.name}/{name}", [f"{self.name}/{p.name}" for p in self.parts]
+        )
 
     def with_seed(self, seed: int | str) -> Furniture:
         """A copy with another seed part, given by index or part name."""
@@ -189,7 +193,9 @@ class Furniture:
         """(N, 4, 4) target poses of all parts."""
         return np.stack([p.target_pose for p in self.parts])
 
-    def assembled_mesh(self, poses: np.ndarray | None = None, parts: list[int] | None = None) -> trimesh.Trimesh:
+    def assembled_mesh(
+        self, poses: np.ndarray | None = None, parts: list[int] | None = None
+    ) -> trimesh.Trimesh:
         """One mesh of the chosen parts (all by default) at ``poses`` (target poses by default)."""
         poses = self.target_poses() if poses is None else poses
         chosen = range(self.n_parts) if parts is None else parts

@@ -121,7 +121,11 @@ class _Builder:
         self.real: dict[str, list[Site]] = {}
 
     def add(
-        self, name: str, kind: str, mesh: trimesh.Trimesh, pos: Sequence[float],
+        self,
+        name: str,
+        kind: str,
+        mesh: trimesh.Trimesh,
+        pos: Sequence[float],
         rot: np.ndarray | None = None,
     ) -> None:
         """Add part ``name`` of ``kind`` (its site group label) at target pose (pos, rot)."""
@@ -158,8 +162,9 @@ class _Builder:
         return Furniture(self.name, tuple(parts), largest_part(parts))
 
 
-def _add_legs(b: _Builder, mesh: trimesh.Trimesh, length: float, half_x: float, half_y: float,
-              under: str) -> None:
+def _add_legs(
+    b: _Builder, mesh: trimesh.Trimesh, length: float, half_x: float, half_y: float, under: str
+) -> None:
     """Four identical vertical legs under the corners, each turned by a quarter turn."""
     for i, (sx, sy) in enumerate(_CORNERS):
         name = f"leg{i + 1}"
@@ -196,8 +201,13 @@ def chair(seed: int = 0, sites_per_part: int = DEFAULT_SITES_PER_PART) -> Furnit
     b.add("seat", "seat", _box((width, depth, thick)), (0, 0, seat_h - thick / 2))
     length = seat_h - thick
     _add_legs(b, _box((leg, leg, length)), length, width / 2 - leg / 2, depth / 2 - leg / 2, "seat")
-    b.add("back", "back", _box((width, back_h, back_t)),
-          (0, -depth / 2 + back_t / 2, seat_h + back_h / 2), _rot("x", 90))
+    b.add(
+        "back",
+        "back",
+        _box((width, back_h, back_t)),
+        (0, -depth / 2 + back_t / 2, seat_h + back_h / 2),
+        _rot("x", 90),
+    )
     b.join("back", _pose((0, -back_h / 2, 0), _rot("x", 90)), "seat", _HALF)
     return b.build(sites_per_part)
 

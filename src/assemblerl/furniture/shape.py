@@ -107,7 +107,9 @@ class PartCloud:
 
     @classmethod
     def of(cls, mesh: trimesh.Trimesh, tol: ShapeTolerance, seed: int = 0) -> PartCloud:
-        return cls(sample_part(mesh, tol.n_points, seed), sample_part(mesh, tol.n_reference, seed + 1))
+        return cls(
+            sample_part(mesh, tol.n_points, seed), sample_part(mesh, tol.n_reference, seed + 1)
+        )
 
     @property
     def tree(self) -> cKDTree:

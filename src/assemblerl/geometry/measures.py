@@ -190,8 +190,10 @@ def compute_measures(
     else:
         to_target = np.asarray(partial_to_target, dtype=np.float64)
         if to_target.shape != (len(partial),) or not np.all(np.isfinite(to_target)):
-            raise ValueError(f"partial_to_target must be finite with shape ({len(partial)},), "
-                             f"got {to_target.shape}")
+            raise ValueError(
+                f"partial_to_target must be finite with shape ({len(partial)},), "
+                f"got {to_target.shape}"
+            )
     partial_tree = build_tree(partial)
     to_partial = partial_tree.query(target, k=1, workers=1)[0]
     p2t = float(np.mean(to_target))

@@ -109,16 +109,28 @@ class MultiStartConfig:
     """Seed of the subsamples, fixed so a given input always gives the same result."""
 
     def __post_init__(self) -> None:
-        counts = (self.hypothesis_points, self.coarse_points, self.max_translations,
-                  self.per_rotation, self.n_refine, self.n_final, self.refine_points,
-                  self.frame_points, self.frame_neighbours - 2)
-        if min(counts) < 1 or min(self.coarse_iterations, self.anderson,
-                                   self.hypothesis_iterations) < 0:
+        counts = (
+            self.hypothesis_points,
+            self.coarse_points,
+            self.max_translations,
+            self.per_rotation,
+            self.n_refine,
+            self.n_final,
+            self.refine_points,
+            self.frame_points,
+            self.frame_neighbours - 2,
+        )
+        if (
+            min(counts) < 1
+            or min(self.coarse_iterations, self.anderson, self.hypothesis_iterations) < 0
+        ):
             raise ValueError(f"invalid multi-start settings: {self}")
         if self.n_refine > self.n_coarse:
             raise ValueError(f"n_refine must be <= n_coarse: {self}")
-        if min(self.translation_step, self.truncation, self.frame_tolerance_deg,
-               self.tie_ratio) <= 0.0:
+        if (
+            min(self.translation_step, self.truncation, self.frame_tolerance_deg, self.tie_ratio)
+            <= 0.0
+        ):
             raise ValueError(f"multi-start lengths and angles must be > 0: {self}")
 
 
@@ -237,8 +249,14 @@ class _CachedNearest:
     less than that distance.
     """
 
-    def __init__(self, tree: cKDTree, target: np.ndarray, max_distance: float,
-                 k: int = 6, radius: float = 0.05) -> None:
+    def __init__(
+        self,
+        tree: cKDTree,
+        target: np.ndarray,
+        max_distance: float,
+        k: int = 6,
+        radius: float = 0.05,
+    ) -> None:
         self._tree, self._k, self._radius = tree, max(k, 2), radius
         self._max, self._far = max_distance, 2.0 * max_distance
         self._padded = np.vstack([target, np.full((1, 3), np.inf)])  # len(target): none
@@ -315,8 +333,7 @@ class _Iterate:
     energy: float  # mean squared distance, outliers counted at the correspondence distance
 
 
-def _evaluate(pose: np.ndarray, src: np.ndarray, nearest: _CachedNearest,
-              max_d: float) -> _Iterate:
+def _evaluate(pose: np.ndarray, src: np.ndarray, nearest: _CachedNearest, max_d: float) -> _Iterate:
     moved = _transform(pose, src)
     dist, index = nearest(moved)
     inlier = dist <= max_d
@@ -386,8 +403,9 @@ def _rotation_matrix(vec: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
 
 
-def _icp(src: np.ndarray, target: np.ndarray, tree: cKDTree, config: ICPConfig,
-         init: np.ndarray) -> ICPResult:
+def _icp(
+    src: np.ndarray, target: np.ndarray, tree: cKDTree, config: ICPConfig, init: np.ndarray
+) -> ICPResult:
     max_d = config.max_correspondence_distance
     nearest = _CachedNearest(tree, target, max_d, config.cache_neighbours, config.cache_radius)
     state = _evaluate(init.copy(), src, nearest, max_d)
@@ -402,8 +420,10 @@ def _icp(src: np.ndarray, target: np.ndarray, tree: cKDTree, config: ICPConfig,
             accel.reset()  # safeguard: fall back to the plain step
             new = _evaluate(plain, src, nearest, max_d)
         n_iter += 1
-        converged = (abs(state.fitness - new.fitness) < config.relative_fitness
-                     and abs(state.rmse - new.rmse) < config.relative_rmse)
+        converged = (
+            abs(state.fitness - new.fitness) < config.relative_fitness
+            and abs(state.rmse - new.rmse) < config.relative_rmse
+        )
         state = new
     dist = state.dist.copy()
     far = np.isinf(dist)  # outliers known only to be out of range: measure them
@@ -413,8 +433,9 @@ def _icp(src: np.ndarray, target: np.ndarray, tree: cKDTree, config: ICPConfig,
     return ICPResult(state.pose, state.fitness, state.rmse, n_iter, converged, score, dist)
 
 
-def _check_inputs(source: np.ndarray, target_tree: cKDTree,
-                  target_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _check_inputs(
+    source: np.ndarray, target_tree: cKDTree, target_points: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     src = check_points(source, "source")
     target = check_points(target_points, "target_points")
     check_tree(target_tree, "target_tree", len(target))
@@ -542,8 +563,14 @@ class TargetIndex:
     nearest: np.ndarray
 
     @classmethod
-    def build(cls, points: np.ndarray, tree: cKDTree | None = None, spacing: float = 0.01,
-              padding: float = 0.1, search: MultiStartConfig | None = None) -> TargetIndex:
+    def build(
+        cls,
+        points: np.ndarray,
+        tree: cKDTree | None = None,
+        spacing: float = 0.01,
+        padding: float = 0.1,
+        search: MultiStartConfig | None = None,
+    ) -> TargetIndex:
         """Index of ``points`` (m, 3); the grid covers their box grown by ``padding`` and
         its spacing is enlarged if it would exceed 2e6 voxels. A 1 cm grid of a piece of
         furniture has ~1e5-3e5 voxels and builds in tens of milliseconds; finer than
@@ -579,12 +606,14 @@ class TargetIndex:
         return np.sqrt(np.einsum("...j,...j->...", diff, diff)), index
 
 
-def candidate_rotations(src_frames: list[np.ndarray], dst_frames: np.ndarray,
-                        min_degrees: float = 5.0) -> np.ndarray:
+def candidate_rotations(
+    src_frames: list[np.ndarray], dst_frames: np.ndarray, min_degrees: float = 5.0
+) -> np.ndarray:
     """(r, 3, 3) rotations taking each source frame onto each target frame with each of
     the 24 axis assignments, rotations within ``min_degrees`` of an earlier one merged."""
-    rots = np.concatenate([dst @ _AXIS_ALIGNMENTS @ src.T for dst in dst_frames
-                           for src in src_frames])
+    rots = np.concatenate(
+        [dst @ _AXIS_ALIGNMENTS @ src.T for dst in dst_frames for src in src_frames]
+    )
     traces = np.einsum("aij,bij->ab", rots, rots)  # 1 + 2 cos(angle between a and b)
     close = (traces - 1.0) / 2.0 >= np.cos(np.deg2rad(min_degrees))
     dropped = np.zeros(len(rots), dtype=bool)
@@ -596,8 +625,9 @@ def candidate_rotations(src_frames: list[np.ndarray], dst_frames: np.ndarray,
     return rots[keep]
 
 
-def _translations(rotated: np.ndarray, axes: np.ndarray, box: np.ndarray,
-                  search: MultiStartConfig) -> np.ndarray:
+def _translations(
+    rotated: np.ndarray, axes: np.ndarray, box: np.ndarray, search: MultiStartConfig
+) -> np.ndarray:
     """(h, 3) translations keeping rotated source points (k, 3) inside the target box
     (2, 3), the box being axis-aligned in the frame ``axes``; a regular grid of spacing
     ``translation_step``, coarsened to at most ``max_translations`` points."""
@@ -610,13 +640,16 @@ def _translations(rotated: np.ndarray, axes: np.ndarray, box: np.ndarray,
     while np.prod(counts) > search.max_translations:
         step *= 1.1
         counts = 1 + np.ceil((hi - lo) / step)
-    ticks = [np.linspace(a, b, int(n)) if n > 1 else np.array([(a + b) / 2])
-             for a, b, n in zip(lo, hi, counts, strict=True)]
+    ticks = [
+        np.linspace(a, b, int(n)) if n > 1 else np.array([(a + b) / 2])
+        for a, b, n in zip(lo, hi, counts, strict=True)
+    ]
     return np.stack(np.meshgrid(*ticks, indexing="ij"), axis=-1).reshape(-1, 3) @ axes.T
 
 
-def _hypotheses(src: np.ndarray, rots: np.ndarray, index: TargetIndex,
-                search: MultiStartConfig) -> np.ndarray:
+def _hypotheses(
+    src: np.ndarray, rots: np.ndarray, index: TargetIndex, search: MultiStartConfig
+) -> np.ndarray:
     """Best poses (K, 4, 4) of the exhaustive rotation x translation grid, each of the
     best few per rotation first improved by a few trimmed ICP steps on the voxel grid."""
     axes = index.frames[0]
@@ -644,16 +677,21 @@ def _hypotheses(src: np.ndarray, rots: np.ndarray, index: TargetIndex,
     return poses[np.argsort(score, kind="stable")[: search.n_coarse]]
 
 
-def _batched_icp(src: np.ndarray, starts: np.ndarray, tree: cKDTree, target: np.ndarray,
-                 iterations: int, max_d: float) -> tuple[np.ndarray, np.ndarray]:
+def _batched_icp(
+    src: np.ndarray,
+    starts: np.ndarray,
+    tree: cKDTree,
+    target: np.ndarray,
+    iterations: int,
+    max_d: float,
+) -> tuple[np.ndarray, np.ndarray]:
     """Exact trimmed ICP (pairs within ``max_d``) of S starts on a small source (k, 3) at
     once: poses (S, 4, 4) and RMS distances capped at ``max_d`` (S,)."""
     poses = starts.copy()
     n_starts, k = len(starts), len(src)
     for step in range(iterations + 1):
         moved = np.matmul(src[None], poses[:, :3, :3].transpose(0, 2, 1)) + poses[:, None, :3, 3]
-        dist, index = tree.query(moved.reshape(-1, 3), k=1, workers=1,
-                                 distance_upper_bound=max_d)
+        dist, index = tree.query(moved.reshape(-1, 3), k=1, workers=1, distance_upper_bound=max_d)
         dist = dist.reshape(n_starts, k)
         if step == iterations:
             break
@@ -711,19 +749,29 @@ def robust_register(
         raise ValueError(f"index holds {index.points.shape} points, target {target.shape}")
     order = np.random.default_rng(search.seed).permutation(len(src))
     head = src[order[: search.frame_cloud_points]]
-    rots = candidate_rotations(_frames(head, build_tree(head), search), index.frames,
-                               search.duplicate_degrees)
+    rots = candidate_rotations(
+        _frames(head, build_tree(head), search), index.frames, search.duplicate_degrees
+    )
     starts = _hypotheses(src[order[: search.hypothesis_points]], rots, index, search)
     trim = min(config.max_correspondence_distance, 2.0 * search.truncation)
-    poses, scores = _batched_icp(src[order[: search.coarse_points]], starts, target_tree,
-                                 target, search.coarse_iterations, trim)
+    poses, scores = _batched_icp(
+        src[order[: search.coarse_points]],
+        starts,
+        target_tree,
+        target,
+        search.coarse_iterations,
+        trim,
+    )
     fast = replace(config, anderson=config.anderson or search.anderson)
     loose = replace(fast, relative_rmse=max(fast.relative_rmse, search.refine_tolerance))
     middle = src[order[: search.refine_points]]
-    refined = [_icp(middle, target, target_tree, loose, poses[i])
-               for i in np.argsort(scores, kind="stable")[: search.n_refine]]
+    refined = [
+        _icp(middle, target, target_tree, loose, poses[i])
+        for i in np.argsort(scores, kind="stable")[: search.n_refine]
+    ]
     refined.sort(key=lambda r: r.score)
-    finals = [r for r in refined[: search.n_final]
-              if r.score <= refined[0].score * search.tie_ratio]
+    finals = [
+        r for r in refined[: search.n_final] if r.score <= refined[0].score * search.tie_ratio
+    ]
     results = [_icp(src, target, target_tree, fast, r.transformation) for r in finals]
     return min(results, key=lambda r: r.score)

@@ -75,8 +75,9 @@ class FaceTable:
         if not np.issubdtype(tris.dtype, np.integer):
             raise ValueError(f"faces must be integer indices, got dtype {tris.dtype}")
         if tris.min() < 0 or tris.max() >= len(verts):
-            raise ValueError(f"face indices must lie in [0, {len(verts)}), got "
-                             f"[{tris.min()}, {tris.max()}]")
+            raise ValueError(
+                f"face indices must lie in [0, {len(verts)}), got [{tris.min()}, {tris.max()}]"
+            )
         corners = verts[tris]  # (F, 3, 3)
         cumulative = np.cumsum(trimesh.triangles.area(corners))
         if not np.isfinite(cumulative[-1]):
