@@ -41,6 +41,13 @@ def _fail(exc: Exception) -> None:
     raise typer.Exit(2)
 
 
+def _load(name: str, library: Path | None, sites_per_part: int):
+    try:
+        return load_furniture(name, library, sites_per_part)
+    except (AssemblerlError, FileNotFoundError) as exc:
+        _fail(exc)
+
+
 @library_app.command("list")
 def library_list(library: LibraryOpt = None) -> None:
     """List the furniture of a library."""
@@ -67,10 +74,7 @@ def library_show(
     from assemblerl.complexity import count_correct_sequences, n_sequences
     from assemblerl.groundtruth import GroundTruth
 
-    try:
-        furniture = load_furniture(name, library, sites_per_part)
-    except (AssemblerlError, FileNotFoundError) as exc:
-        _fail(exc)
+    furniture = _load(name, library, sites_per_part)
     truth = GroundTruth(furniture)
     table = Table(title=f"{furniture.name} ({furniture.n_parts} parts)")
     for col in ("#", "part", "real sites", "fake sites", "area m2", "size m", "shape class"):
@@ -118,10 +122,7 @@ def render(
     """Picture of the assembled furniture, parts coloured and sites marked."""
     from assemblerl.render import render_furniture
 
-    try:
-        furniture = load_furniture(name, library, sites_per_part)
-    except (AssemblerlError, FileNotFoundError) as exc:
-        _fail(exc)
+    furniture = _load(name, library, sites_per_part)
     path = render_furniture(furniture, out, show_sites=sites)
     console.print(f"wrote {path}")
 
@@ -138,10 +139,7 @@ def export(
     """Export a furniture (e.g. a procedural one) to the IKEA XML + STL format."""
     from assemblerl.furniture.export import export_mjcf
 
-    try:
-        furniture = load_furniture(name, library, sites_per_part)
-    except (AssemblerlError, FileNotFoundError) as exc:
-        _fail(exc)
+    furniture = _load(name, library, sites_per_part)
     console.print(f"wrote {export_mjcf(furniture, out)}")
 
 
