@@ -7,14 +7,13 @@ computed once per furniture from the meshes alone and cached by the caller.
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from assemblerl.geometry.transforms import make_pose, transform_points
+from assemblerl.geometry.transforms import AXIS_ROTATIONS, make_pose, transform_points
 
 
 @dataclass(frozen=True)
@@ -47,11 +46,6 @@ def mean_nn(a: np.ndarray, tree_b: cKDTree, cap: float = np.inf) -> float:
     return float(np.minimum(dist, cap).mean())
 
 
-def symmetric_mean_nn(a: np.ndarray, b: np.ndarray) -> float:
-    """max(mean NN a->b, mean NN b->a) of two (n, 3) clouds."""
-    return max(mean_nn(a, cKDTree(b)), mean_nn(b, cKDTree(a)))
-
-
 def principal_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Centroid (3,), principal axes (3, 3) as columns (right-handed), eigenvalues (3,)
     in decreasing order, of a cloud (n, 3)."""
@@ -63,21 +57,6 @@ def principal_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
     if np.linalg.det(vecs) < 0:
         vecs[:, 2] *= -1
     return centre, vecs, vals
-
-
-def _axis_rotations() -> list[np.ndarray]:
-    """The 24 proper rotations that permute and flip the coordinate axes."""
-    rots = []
-    for perm in itertools.permutations(range(3)):
-        for signs in itertools.product((1, -1), repeat=3):
-            rot = np.zeros((3, 3))
-            rot[list(range(3)), list(perm)] = signs
-            if np.linalg.det(rot) > 0:
-                rots.append(rot)
-    return rots
-
-
-AXIS_ROTATIONS = _axis_rotations()
 
 
 def candidate_rotations(vals: np.ndarray, rel_tol: float = 0.05) -> list[np.ndarray]:

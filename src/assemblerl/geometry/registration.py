@@ -22,7 +22,6 @@ target's box, and refines the best hypotheses with ICP (see its docstring).
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -31,6 +30,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from assemblerl.geometry.measures import build_tree, check_points, check_tree
+from assemblerl.geometry.transforms import AXIS_ROTATIONS
 
 
 @dataclass(frozen=True)
@@ -517,21 +517,6 @@ def _frames(points: np.ndarray, tree: cKDTree, search: MultiStartConfig) -> list
     return [*dominant, _principal_axes(points)]
 
 
-def _axis_alignments() -> np.ndarray:
-    """The 24 rotations mapping the coordinate axes onto signed coordinate axes."""
-    mats = []
-    for perm in itertools.permutations(range(3)):
-        for signs in itertools.product((1.0, -1.0), repeat=3):
-            m = np.zeros((3, 3))
-            m[np.arange(3), perm] = signs
-            if np.linalg.det(m) > 0.0:
-                mats.append(m)
-    return np.array(mats)
-
-
-_AXIS_ALIGNMENTS = _axis_alignments()
-
-
 @dataclass(frozen=True, eq=False)
 class TargetIndex:
     """What :func:`robust_register` precomputes about a target; build once per target.
@@ -612,7 +597,7 @@ def candidate_rotations(
     """(r, 3, 3) rotations taking each source frame onto each target frame with each of
     the 24 axis assignments, rotations within ``min_degrees`` of an earlier one merged."""
     rots = np.concatenate(
-        [dst @ _AXIS_ALIGNMENTS @ src.T for dst in dst_frames for src in src_frames]
+        [dst @ AXIS_ROTATIONS @ src.T for dst in dst_frames for src in src_frames]
     )
     traces = np.einsum("aij,bij->ab", rots, rots)  # 1 + 2 cos(angle between a and b)
     close = (traces - 1.0) / 2.0 >= np.cos(np.deg2rad(min_degrees))

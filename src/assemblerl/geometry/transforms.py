@@ -5,6 +5,8 @@ Quaternions follow MuJoCo's convention: ``(w, x, y, z)``.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -83,3 +85,19 @@ def is_rigid(pose: np.ndarray, atol: float = 1e-6) -> bool:
         and abs(np.linalg.det(rot) - 1.0) < atol
         and np.allclose(pose[3], [0, 0, 0, 1], atol=atol)
     )
+
+
+def _axis_rotations() -> np.ndarray:
+    """The 24 proper rotations mapping the coordinate axes onto signed coordinate axes."""
+    mats = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            m = np.zeros((3, 3))
+            m[np.arange(3), perm] = signs
+            if np.linalg.det(m) > 0.0:
+                mats.append(m)
+    return np.array(mats)
+
+
+AXIS_ROTATIONS = _axis_rotations()
+"""(24, 3, 3): every rotation that permutes and flips the coordinate axes."""
