@@ -686,6 +686,70 @@ def _batched_icp(
     return poses, np.sqrt(np.mean(dist**2, axis=1))
 
 
+def refine_starts(
+    source: np.ndarray,
+    target_tree: cKDTree,
+    target_points: np.ndarray,
+    starts: np.ndarray,
+    config: ICPConfig = ICPConfig(),
+    search: MultiStartConfig = MultiStartConfig(),
+) -> list[ICPResult]:
+    """Refine candidate poses ``starts`` (S, 4, 4) of ``source``: an accelerated ICP on a
+    fixed subsample of ``search.refine_points`` points from every start, then the best
+    (and any within ``tie_ratio`` of it, up to ``n_final``) at full resolution with
+    ``config`` (plus Anderson acceleration ``search.anderson`` if ``config`` has none).
+
+    Returns the full-resolution results, best (smallest ``score``) first.
+    """
+    src, target = _check_inputs(source, target_tree, target_points)
+    order = np.random.default_rng(search.seed).permutation(len(src))
+    fast = replace(config, anderson=config.anderson or search.anderson)
+    loose = replace(fast, relative_rmse=max(fast.relative_rmse, search.refine_tolerance))
+    middle = src[order[: search.refine_points]]
+    refined = sorted(
+        (_icp(middle, target, target_tree, loose, start) for start in starts),
+        key=lambda r: r.score,
+    )
+    finals = [
+        r for r in refined[: search.n_final] if r.score <= refined[0].score * search.tie_ratio
+    ]
+    results = [_icp(src, target, target_tree, fast, r.transformation) for r in finals]
+    return sorted(results, key=lambda r: r.score)
+
+
+def multi_start(
+    source: np.ndarray,
+    target_tree: cKDTree,
+    target_points: np.ndarray,
+    search: MultiStartConfig = MultiStartConfig(),
+    index: TargetIndex | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Stages 1-2 of :func:`robust_register`: candidate poses (n_coarse, 4, 4) of
+    ``source`` whatever its initial pose, best first, and their subsample scores."""
+    src, target = _check_inputs(source, target_tree, target_points)
+    if index is None:
+        index = TargetIndex.build(target, target_tree, search=search)
+    elif index.points.shape != target.shape:
+        raise ValueError(f"index holds {index.points.shape} points, target {target.shape}")
+    order = np.random.default_rng(search.seed).permutation(len(src))
+    head = src[order[: search.frame_cloud_points]]
+    rots = candidate_rotations(
+        _frames(head, build_tree(head), search), index.frames, search.duplicate_degrees
+    )
+    starts = _hypotheses(src[order[: search.hypothesis_points]], rots, index, search)
+    trim = 2.0 * search.truncation
+    poses, scores = _batched_icp(
+        src[order[: search.coarse_points]],
+        starts,
+        target_tree,
+        target,
+        search.coarse_iterations,
+        trim,
+    )
+    ranked = np.argsort(scores, kind="stable")
+    return poses[ranked], scores[ranked]
+
+
 def robust_register(
     source: np.ndarray,
     target_tree: cKDTree,
@@ -702,12 +766,10 @@ def robust_register(
        target's box is scored on a small fixed subsample by the mean truncated
        distance to the target (voxel lookups of :class:`TargetIndex`); the best few
        per rotation take a few trimmed ICP steps on the voxel grid.
-    2. The ``n_coarse`` best hypotheses run a batched exact ICP on a subsample.
-    3. The ``n_refine`` best run an accelerated ICP on a larger subsample; the best
-       (and any within ``tie_ratio`` of it, up to ``n_final``) run :func:`icp` at full
-       resolution with ``config`` (plus Anderson acceleration ``search.anderson`` if
-       ``config`` has none). The smallest ``score`` (RMS distance source -> target,
-       the ICP objective) wins.
+    2. The ``n_coarse`` best hypotheses run a batched exact ICP on a subsample
+       (:func:`multi_start`).
+    3. The ``n_refine`` best are refined by :func:`refine_starts`; the smallest
+       ``score`` (RMS distance source -> target, the ICP objective) wins.
 
     Scores are one-sided because the source is often a part of the target (a partial
     assembly against the full furniture). A source that fits the target in several
@@ -727,36 +789,7 @@ def robust_register(
     ICPResult
         Of the winning refinement (``n_iterations`` counts its full-resolution updates).
     """
-    src, target = _check_inputs(source, target_tree, target_points)
-    if index is None:
-        index = TargetIndex.build(target, target_tree, search=search)
-    elif index.points.shape != target.shape:
-        raise ValueError(f"index holds {index.points.shape} points, target {target.shape}")
-    order = np.random.default_rng(search.seed).permutation(len(src))
-    head = src[order[: search.frame_cloud_points]]
-    rots = candidate_rotations(
-        _frames(head, build_tree(head), search), index.frames, search.duplicate_degrees
-    )
-    starts = _hypotheses(src[order[: search.hypothesis_points]], rots, index, search)
-    trim = min(config.max_correspondence_distance, 2.0 * search.truncation)
-    poses, scores = _batched_icp(
-        src[order[: search.coarse_points]],
-        starts,
-        target_tree,
-        target,
-        search.coarse_iterations,
-        trim,
-    )
-    fast = replace(config, anderson=config.anderson or search.anderson)
-    loose = replace(fast, relative_rmse=max(fast.relative_rmse, search.refine_tolerance))
-    middle = src[order[: search.refine_points]]
-    refined = [
-        _icp(middle, target, target_tree, loose, poses[i])
-        for i in np.argsort(scores, kind="stable")[: search.n_refine]
-    ]
-    refined.sort(key=lambda r: r.score)
-    finals = [
-        r for r in refined[: search.n_final] if r.score <= refined[0].score * search.tie_ratio
-    ]
-    results = [_icp(src, target, target_tree, fast, r.transformation) for r in finals]
-    return min(results, key=lambda r: r.score)
+    poses, _ = multi_start(source, target_tree, target_points, search, index)
+    return refine_starts(
+        source, target_tree, target_points, poses[: search.n_refine], config, search
+    )[0]

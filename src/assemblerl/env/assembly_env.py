@@ -1,0 +1,338 @@
+"""The Gymnasium environment of furniture assembly (paper Sect. III)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from scipy.spatial.transform import Rotation
+
+from assemblerl.assembly.actions import decode, n_actions
+from assemblerl.assembly.state import AssemblyState, Outcome
+from assemblerl.features.encoders import PartEncoder, make_encoder
+from assemblerl.features.parts import part_features
+from assemblerl.furniture.library import load_furniture
+from assemblerl.furniture.model import Furniture
+from assemblerl.furniture.procedural import DEFAULT_FURNITURE
+from assemblerl.geometry.transforms import make_pose
+from assemblerl.groundtruth import GroundTruth
+from assemblerl.presets import Preset, preset_for, resolve_name
+from assemblerl.reward import StepContext, make_reward
+from assemblerl.reward.scoring import CloudScorer, Score, ScorerConfig
+
+FEATURE_DIM = 256
+LIBRARY_ENV = "ASSEMBLERL_LIBRARY"
+"""Environment variable naming the default furniture folder (e.g. the paper's XMLs)."""
+
+
+@dataclass(frozen=True)
+class ScatterConfig:
+    """How initial part poses are drawn (from the env's seeded RNG).
+
+    The seed part starts near its target pose, as in the official code (its hard-coded
+    poses are ~8 degrees and ~20 cm off): a random rotation of at most
+    ``seed_rotation_deg`` and a random offset of at most ``seed_offset`` metres. Every
+    other part gets a uniformly random rotation and a position on a ring around the
+    furniture, ``spread`` times the furniture's size from its centre.
+    """
+
+    seed_rotation_deg: float = 10.0
+    seed_offset: float = 0.2
+    spread: float = 1.0
+
+
+def scatter_poses(
+    furniture: Furniture, rng: np.random.Generator, config: ScatterConfig = ScatterConfig()
+) -> np.ndarray:
+    """(N, 4, 4) initial poses (see :class:`ScatterConfig`)."""
+    targets = furniture.target_poses()
+    centre = targets[:, :3, 3].mean(axis=0)
+    size = max(float(np.ptp(targets[:, :3, 3], axis=0).max()), 0.3)
+    n = furniture.n_parts
+    poses = np.empty((n, 4, 4))
+    angles = rng.uniform(0.0, 2.0 * np.pi, n) + np.arange(n) * 2.0 * np.pi / n
+    for i in range(n):
+        rot = Rotation.random(random_state=rng).as_matrix()
+        radius = config.spread * size * (1.0 + 0.25 * rng.random())
+        pos = centre + radius * np.array([np.cos(angles[i]), np.sin(angles[i]), 0.0])
+        poses[i] = make_pose(pos, rot)
+    axis = rng.normal(size=3)
+    angle = np.deg2rad(config.seed_rotation_deg) * rng.random()
+    tilt = Rotation.from_rotvec(angle * axis / np.linalg.norm(axis)).as_matrix()
+    shift = rng.normal(size=3)
+    shift *= config.seed_offset * rng.random() / np.linalg.norm(shift)
+    seed = targets[furniture.seed]
+    poses[furniture.seed] = make_pose(seed[:3, 3] + shift, tilt @ seed[:3, :3])
+    return poses
+
+
+def _default_library(library: str | os.PathLike[str] | None) -> str | os.PathLike[str] | None:
+    return library if library is not None else os.environ.get(LIBRARY_ENV) or None
+
+
+class AssemblyEnv(gym.Env):
+    """Assemble a furniture by joining connection sites.
+
+    ## Description
+    A furniture of N rigid parts with S connection sites each (6 in the paper; extra
+    sites are distractors). An episode starts with the seed part alone in the
+    assembly; an action joins site k of part i to site l of part j, moving the part that
+    is not yet in the assembly so the two site frames coincide. The reward compares a
+    point cloud of the partial assembly with the target cloud (paper Alg. 1) and never
+    sees which connections are right; ground truth only fills ``info``.
+
+    ## Action Space
+    ``Discrete(N (N - 1) / 2 * S^2)``, the official flat order: ``pair(i, j) * S^2 +
+    k * S + l`` over pairs ``i < j`` (see :mod:`assemblerl.assembly.actions`).
+
+    ## Observation Space
+    ``Dict``: ``node_features`` ((1 + S) N, 256) float32: part nodes 0..N-1 hold the
+    part encoder's feature of the part's cloud in its own frame; site node
+    ``N + S i + k`` is one-hot at ``S i + k``. ``adjacency`` ((1 + S) N, (1 + S) N)
+    float32: part-site edges and one site-site edge per connection made, symmetric, no
+    self loops. ``action_mask`` (n_actions,) int8: 1 for the actions that attach a part
+    (also :meth:`action_masks` for sb3-contrib's MaskablePPO).
+
+    ## Rewards
+    Chosen by name (``reward=``, see :mod:`assemblerl.reward`); the named terms are in
+    ``info["reward_terms"]`` and sum to the reward.
+
+    ## Starting State
+    Parts scattered by :func:`scatter_poses` from the ``reset`` seed. By default the
+    poses are drawn once (at the first reset) and kept for every later episode, the
+    paper's protocol; ``scatter="episode"`` draws them anew at every reset.
+
+    ## Episode End
+    Terminated when every part is assembled or the reward ends it (Alg. 1: neither part
+    in the assembly, incompleteness not decreasing); truncated after ``max_steps``
+    actions (10 in the paper).
+
+    ## Arguments
+    ``furniture`` (name, path or :class:`Furniture`; short paper names such as
+    ``"lack"`` work), ``reward``, ``library`` (folder of IKEA XMLs; default the
+    ``ASSEMBLERL_LIBRARY`` environment variable, else the procedural library),
+    ``registration`` (``"robust"`` or ``"official"``), ``encoder`` (``"pointnet2"``,
+    ``"descriptor"`` or a :class:`PartEncoder`), ``encoder_weights``, ``preset`` and
+    the overrides ``n_points``, ``n_th``, ``d_th``, ``max_steps``, ``seed_part``,
+    ``scatter`` (``"fixed"`` or ``"episode"``), ``sites_per_part``, ``cache_size``,
+    ``reward_kwargs``.
+
+    ## Version History
+    * v0: first version.
+    """
+
+    metadata = {"render_modes": []}  # noqa: RUF012 - gymnasium's convention
+
+    def __init__(
+        self,
+        furniture: str | Furniture = DEFAULT_FURNITURE,
+        reward: str = "assemblerl",
+        library: str | os.PathLike[str] | None = None,
+        registration: str = "robust",
+        encoder: str | PartEncoder = "descriptor",
+        encoder_weights: str | os.PathLike[str] | None = None,
+        preset: Preset | None = None,
+        n_points: int | None = None,
+        n_th: int | None = None,
+        d_th: float | None = None,
+        max_steps: int | None = None,
+        seed_part: str | int | None = None,
+        scatter: str = "fixed",
+        scatter_config: ScatterConfig = ScatterConfig(),
+        sites_per_part: int = 6,
+        cache_size: int = 2048,
+        sample_seed: int = 0,
+        reward_kwargs: dict[str, Any] | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        super().__init__()
+        if scatter not in ("fixed", "episode"):
+            raise ValueError(f"scatter must be 'fixed' or 'episode', got {scatter!r}")
+        if isinstance(furniture, Furniture):
+            base = furniture
+        else:
+            name = resolve_name(str(furniture))
+            base = load_furniture(name, _default_library(library), sites_per_part)
+        self.preset = preset or preset_for(
+            base, n_points=n_points, n_th=n_th, d_th=d_th, max_steps=max_steps
+        )
+        chosen_seed = seed_part if seed_part is not None else self.preset.seed_part
+        self.furniture = base.with_seed(chosen_seed) if chosen_seed is not None else base
+        self.render_mode = render_mode
+        n, s = self.furniture.n_parts, self.furniture.sites_per_part
+        if s * n > FEATURE_DIM:
+            raise ValueError(
+                f"{self.furniture.name}: {n} parts x {s} sites do not fit the {FEATURE_DIM}-d "
+                "one-hot site features"
+            )
+        self.scatter = scatter
+        self.scatter_config = scatter_config
+        self.reward_fn = make_reward(reward, self.preset, **(reward_kwargs or {}))
+        self.scorer = CloudScorer(
+            self.furniture,
+            ScorerConfig(
+                n_points=self.preset.n_points,
+                d_th=self.preset.d_th,
+                registration=registration,
+                sample_seed=sample_seed,
+                cache_size=cache_size,
+            ),
+        )
+        self.ground_truth = GroundTruth(self.furniture)
+        if isinstance(encoder, str):
+            kwargs = {} if encoder_weights is None else {"weights": Path(encoder_weights)}
+            encoder = make_encoder(encoder, **kwargs)
+        self.encoder = encoder
+        self._n_nodes = (1 + s) * n
+        self._base_features = self._node_features(part_features(self.furniture, encoder))
+        self._base_adjacency = self._part_site_adjacency()
+        self.n_actions = n_actions(n, s)
+        self.action_space = spaces.Discrete(self.n_actions)
+        self.observation_space = spaces.Dict(
+            {
+                "node_features": spaces.Box(
+                    -np.inf, np.inf, (self._n_nodes, FEATURE_DIM), np.float32
+                ),
+                "adjacency": spaces.Box(0.0, 1.0, (self._n_nodes, self._n_nodes), np.float32),
+                "action_mask": spaces.MultiBinary(self.n_actions),
+            }
+        )
+        self._initial_poses: np.ndarray | None = None
+        self.state: AssemblyState | None = None
+
+    # ------------------------------------------------------------------ observation
+
+    def _site_node(self, part: int, site: int) -> int:
+        return self.furniture.n_parts + self.furniture.sites_per_part * part + site
+
+    def _node_features(self, parts: np.ndarray) -> np.ndarray:
+        n, s = self.furniture.n_parts, self.furniture.sites_per_part
+        if parts.shape != (n, FEATURE_DIM):
+            raise ValueError(f"part encoder gave {parts.shape}, expected ({n}, {FEATURE_DIM})")
+        features = np.zeros((self._n_nodes, FEATURE_DIM), dtype=np.float32)
+        features[:n] = parts
+        features[n + np.arange(n * s), np.arange(n * s)] = 1.0
+        features.setflags(write=False)
+        return features
+
+    def _part_site_adjacency(self) -> np.ndarray:
+        adjacency = np.zeros((self._n_nodes, self._n_nodes), dtype=np.float32)
+        for i in range(self.furniture.n_parts):
+            for k in range(self.furniture.sites_per_part):
+                node = self._site_node(i, k)
+                adjacency[i, node] = adjacency[node, i] = 1.0
+        adjacency.setflags(write=False)
+        return adjacency
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        assert self.state is not None
+        adjacency = self._base_adjacency.copy()
+        for c in self.state.connections:
+            a, b = self._site_node(c.fixed, c.site_fixed), self._site_node(c.free, c.site_free)
+            adjacency[a, b] = adjacency[b, a] = 1.0
+        return {
+            "node_features": self._base_features.copy(),
+            "adjacency": adjacency,
+            "action_mask": self.action_masks().astype(np.int8),
+        }
+
+    def action_masks(self) -> np.ndarray:
+        """(n_actions,) bool: the actions that attach a part (for MaskablePPO)."""
+        assert self.state is not None, "call reset() first"
+        n, s = self.furniture.n_parts, self.furniture.sites_per_part
+        return self.state.valid_mask(n, s)
+
+    # ------------------------------------------------------------------ episode
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        super().reset(seed=seed)
+        if self._initial_poses is None or self.scatter == "episode" or seed is not None:
+            self._initial_poses = scatter_poses(self.furniture, self.np_random, self.scatter_config)
+        self.state = AssemblyState.initial(self.furniture, self._initial_poses)
+        self._steps = 0
+        self._score = self.scorer.score(self.state)
+        self.reward_fn.reset(self._score)
+        return self._observation(), self._info(self._score, {}, None, None)
+
+    def step(
+        self, action: int | np.integer
+    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        assert self.state is not None, "call reset() first"
+        act = decode(int(action), self.furniture.n_parts, self.furniture.sites_per_part)
+        state, outcome = self.state.apply(self.furniture, act)
+        self._steps += 1
+        last = state.complete or self._steps >= self.preset.max_steps
+        score, attached, correct, all_correct = None, None, None, None
+        if outcome is Outcome.ATTACHED:
+            score = self.scorer.score(state)
+            attached = state.connections[-1].free
+            evaluation = self.ground_truth.evaluate(state)
+            correct = evaluation.verdicts[-1].correct
+            all_correct = evaluation.correct == len(evaluation.verdicts)
+        ctx = StepContext(
+            outcome=outcome,
+            previous=self._score,
+            score=score,
+            attached=attached,
+            complete=state.complete,
+            last_step=last,
+            correct=correct,
+            all_correct=all_correct,
+            scale=self.scorer.scale,
+        )
+        result = self.reward_fn.step(ctx)
+        if score is not None:
+            state = self._follow_registration(state, score)
+            self._score = score
+        self.state = state
+        terminated = bool(state.complete or result.terminated)
+        truncated = bool(not terminated and self._steps >= self.preset.max_steps)
+        info = self._info(self._score, result.terms, outcome, correct)
+        if terminated or truncated:
+            info["is_success"] = bool(info["sr_a"])
+        return self._observation(), float(result.reward), terminated, truncated, info
+
+    def _follow_registration(self, state: AssemblyState, score: Score) -> AssemblyState:
+        """Official mode: after a step whose incorrectness is within ``n_th`` (the +5
+        steps of Alg. 1), move the assembly by the ICP result, as the official code
+        does, so the next registration starts aligned."""
+        if self.scorer.config.registration != "official":
+            return state
+        if score.measures.incorrectness > self.preset.n_th:
+            return state
+        poses = state.poses.copy()
+        moved = state.in_assembly
+        poses[moved] = score.transformation @ poses[moved]
+        return dataclasses.replace(state, poses=poses)
+
+    def _info(
+        self,
+        score: Score,
+        terms: dict[str, float],
+        outcome: Outcome | None,
+        correct: bool | None,
+    ) -> dict[str, Any]:
+        assert self.state is not None
+        evaluation = self.ground_truth.evaluate(self.state)
+        m = score.measures
+        return {
+            "outcome": None if outcome is None else outcome.value,
+            "incompleteness": m.incompleteness,
+            "incorrectness": m.incorrectness,
+            "chamfer": m.chamfer,
+            "reward_terms": dict(terms),
+            "correct": correct,
+            "sr_con": evaluation.sr_con,
+            "sr_a": evaluation.sr_a,
+            "label_sr_con": evaluation.label_sr_con,
+            "n_assembled": self.state.n_assembled,
+            "cache_hit_rate": self.scorer.stats.hit_rate,
+        }

@@ -1,0 +1,46 @@
+"""Part node features of a furniture, computed once per (furniture, encoder) and cached.
+
+Each part is sampled in its own frame (never its target pose, which would tell the
+policy where the part goes) and encoded by a :class:`~assemblerl.features.encoders.PartEncoder`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from assemblerl.features.encoders import PartEncoder
+from assemblerl.furniture.model import Furniture
+from assemblerl.geometry.sampling import sample_surface
+
+_CACHE: dict[tuple, np.ndarray] = {}
+_CACHE_SIZE = 64
+
+
+def part_clouds(furniture: Furniture, n_points: int = 2048, seed: int = 0) -> list[np.ndarray]:
+    """(n_points, 3) surface samples of every part in its own frame."""
+    return [
+        sample_surface(p.mesh.vertices, p.mesh.faces, n_points, rng=seed + i)
+        for i, p in enumerate(furniture.parts)
+    ]
+
+
+def part_features(
+    furniture: Furniture, encoder: PartEncoder, n_points: int = 2048, seed: int = 0
+) -> np.ndarray:
+    """(N, feature_dim) float32 features of the parts (read-only, cached)."""
+    key = (
+        furniture.name,
+        furniture.source,
+        tuple(furniture.part_names),
+        repr(encoder),
+        n_points,
+        seed,
+    )
+    hit = _CACHE.get(key)
+    if hit is None:
+        hit = np.asarray(encoder.encode(part_clouds(furniture, n_points, seed)), np.float32)
+        hit.setflags(write=False)
+        if len(_CACHE) >= _CACHE_SIZE:
+            _CACHE.pop(next(iter(_CACHE)))
+        _CACHE[key] = hit
+    return hit

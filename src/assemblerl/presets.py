@@ -1,0 +1,103 @@
+"""Per-furniture settings of the reward: the official AssembleRL code's, shipped as data.
+
+The official code fixed, per furniture, the seed (anchor) part, the incorrectness count
+threshold ``n_th`` and the number of points of both clouds; ``d_th`` = 1.5 cm and at most
+10 steps per episode for all (paper Sect. IV). :data:`PAPER_PRESETS` holds them, keyed
+by the XML name; :data:`SHORT_NAMES` gives the short names used in the paper's tables.
+
+Any other furniture gets :func:`derived_preset`: the largest part as seed (the paper's
+rule), 5000 points, ``n_th`` = 0.2% of the points (10 at 5000, the most common paper
+value), ``d_th`` = 1.5 cm and ``max(10, 2 (N - 1))`` steps, so that furniture with more
+parts than the paper's still leave room for a few wasted steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from assemblerl.furniture.model import Furniture
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Reward settings of one furniture."""
+
+    seed_part: str | None
+    """Name of the seed (anchor) part; None: the largest part by surface area."""
+    n_th: int
+    """Incorrectness threshold: a step is rewarded +5 when at most this many points of
+    P^t lie farther than ``d_th`` from P^T."""
+    n_points: int
+    """Points in the partial cloud P^t and in the target cloud P^T."""
+    d_th: float = 0.015
+    """Incorrectness distance threshold (metres, Euclidean)."""
+    max_steps: int = 10
+    """Steps per episode before truncation."""
+
+    def __post_init__(self) -> None:
+        if self.n_th < 0 or self.n_points < 10 or self.d_th <= 0.0 or self.max_steps < 1:
+            raise ValueError(f"invalid preset: {self}")
+
+
+PAPER_PRESETS: dict[str, Preset] = {
+    "chair_agne_0007": Preset("2_part2", 10, 5000),
+    "chair_bernhard_0146": Preset("2_part2", 10, 5000),
+    "chair_bertil_0148": Preset("0_part0", 1, 5000),
+    "chair_ivar_0668": Preset("0_part0", 10, 5000),
+    "desk_mikael_1064": Preset("3_part3", 155, 5000),
+    "shelf_ivar_0678": Preset("0_part0", 1, 5000),
+    "shelf_liden_0922": Preset("9_part9", 10, 5000),
+    "swivel_chair_0700": Preset("3_chair_seat", 10, 5000),
+    "table_klubbo_0743": Preset("5_part5", 30, 10000),
+    "table_lack_0825": Preset("4_part4", 10, 10000),
+    "tvunit_0406": Preset("4_part4", 150, 10000),
+}
+"""The official code's settings for the paper's 11 furniture."""
+
+SHORT_NAMES: dict[str, str] = {
+    "agne": "chair_agne_0007",
+    "bernhard": "chair_bernhard_0146",
+    "bertil": "chair_bertil_0148",
+    "ivar_chair": "chair_ivar_0668",
+    "mikael": "desk_mikael_1064",
+    "ivar_shelf": "shelf_ivar_0678",
+    "liden": "shelf_liden_0922",
+    "swivel": "swivel_chair_0700",
+    "klubbo": "table_klubbo_0743",
+    "lack": "table_lack_0825",
+    "tvunit": "tvunit_0406",
+}
+"""Short name (as in the paper's tables) -> XML name."""
+
+
+def resolve_name(name: str) -> str:
+    """XML name of a short paper name (``"lack"`` -> ``"table_lack_0825"``); other names
+    are returned unchanged."""
+    return SHORT_NAMES.get(name, name)
+
+
+def derived_preset(furniture: Furniture, n_points: int = 5000) -> Preset:
+    """Settings for a furniture the paper did not use (see the module docstring)."""
+    n = furniture.n_parts
+    return Preset(
+        seed_part=None,
+        n_th=max(1, round(0.002 * n_points)),
+        n_points=n_points,
+        max_steps=max(10, 2 * (n - 1)),
+    )
+
+
+def preset_for(furniture: Furniture | str, **overrides: object) -> Preset:
+    """The paper preset of a furniture (by its name), else :func:`derived_preset`.
+
+    :param furniture: a furniture or its name (a name needs to be a paper one).
+    :param overrides: fields to replace, e.g. ``n_points=2000``; None values are ignored.
+    """
+    name = furniture if isinstance(furniture, str) else furniture.name
+    preset = PAPER_PRESETS.get(resolve_name(name))
+    if preset is None:
+        if isinstance(furniture, str):
+            raise KeyError(f"no paper preset for {name!r}; paper names: {sorted(SHORT_NAMES)}")
+        preset = derived_preset(furniture)
+    changes = {k: v for k, v in overrides.items() if v is not None}
+    return replace(preset, **changes) if changes else preset

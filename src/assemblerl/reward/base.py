@@ -1,0 +1,151 @@
+"""Reward strategies: the interface, the registry and the invalid-action rule.
+
+A reward is a small class with its constants in a ``Config`` dataclass, registered under
+a name with :func:`register_reward` and built by :func:`make_reward`. The environment
+calls :meth:`Reward.reset` with the score of the seed alone at the start of an episode
+and :meth:`Reward.step` after every action; the returned :class:`RewardResult` carries
+the reward, whether the reward ends the episode, and the named terms whose sum is the
+reward (they go into ``info``).
+
+Invalid actions are handled the same way by every reward (paper Alg. 1 and Sect. III-E):
+neither part in the assembly gives -10 and ends the episode; both parts already in the
+assembly (or a site already taken, which the paper does not list and the official
+environment treats alike) gives -1 and changes nothing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+from assemblerl.assembly.state import Outcome
+from assemblerl.presets import Preset
+from assemblerl.reward.scoring import Score
+
+
+@dataclass(frozen=True)
+class StepContext:
+    """What a reward may look at after one action.
+
+    ``score`` and ``attached`` are set for attaching actions only. ``correct`` and
+    ``all_correct`` are ground truth: only the strong-supervision baselines read them.
+    """
+
+    outcome: Outcome
+    previous: Score
+    """Score of the assembly before the action (the last attaching step's)."""
+    score: Score | None = None
+    """Score after the action (attaching actions only)."""
+    attached: int | None = None
+    """Index of the part the action attached."""
+    complete: bool = False
+    """Every part is in the assembly after the action."""
+    last_step: bool = False
+    """The episode ends after this action unless the reward ends it itself (complete
+    assembly or step budget spent)."""
+    correct: bool | None = None
+    """Ground truth: the attached part is placed correctly."""
+    all_correct: bool | None = None
+    """Ground truth: every attached part is placed correctly."""
+    scale: float = 1.0
+    """Diagonal of the target cloud's bounding box, metres."""
+
+
+@dataclass(frozen=True)
+class RewardResult:
+    reward: float
+    terminated: bool = False
+    terms: dict[str, float] = field(default_factory=dict)
+    """Named terms; they sum to ``reward``."""
+
+
+@dataclass(frozen=True)
+class InvalidConfig:
+    """Penalties of invalid actions (paper Alg. 1)."""
+
+    neither: float = -10.0
+    """Neither part is in the assembly (the episode ends)."""
+    both: float = -1.0
+    """Both parts are already in the assembly, or a site is taken (nothing changes)."""
+
+
+class Reward:
+    """Base class: invalid actions by :class:`InvalidConfig`, the rest by :meth:`attach`."""
+
+    name: ClassVar[str] = ""
+    uses_ground_truth: ClassVar[bool] = False
+    Config: ClassVar[type] = InvalidConfig
+
+    def __init__(self, config: object | None = None) -> None:
+        self.config = config if config is not None else self.Config()
+
+    def reset(self, initial: Score) -> None:
+        """Start of an episode; ``initial`` is the score of the seed alone."""
+
+    def step(self, ctx: StepContext) -> RewardResult:
+        invalid = getattr(self.config, "invalid", InvalidConfig())
+        if ctx.outcome is Outcome.NEITHER_ASSEMBLED:
+            return RewardResult(invalid.neither, True, {"reward_invalid": invalid.neither})
+        if ctx.outcome is not Outcome.ATTACHED:
+            return RewardResult(invalid.both, False, {"reward_invalid": invalid.both})
+        return self.attach(ctx)
+
+    def attach(self, ctx: StepContext) -> RewardResult:
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.config})"
+
+
+class EpisodicReward(Reward):
+    """A reward given at the episode's end: when the step budget runs out on an invalid
+    action, that action also carries the episode's (failed) verdict ``config.wrong``."""
+
+    verdict_term: ClassVar[str] = "reward_episode"
+
+    def step(self, ctx: StepContext) -> RewardResult:
+        result = super().step(ctx)
+        if ctx.score is None and ctx.last_step and not result.terminated:
+            end = self.config.wrong
+            terms = {**result.terms, self.verdict_term: end}
+            return RewardResult(result.reward + end, False, terms)
+        return result
+
+
+REWARDS: dict[str, type[Reward]] = {}
+"""Registered rewards by name."""
+
+
+def register_reward(cls: type[Reward]) -> type[Reward]:
+    """Class decorator registering ``cls`` under ``cls.name``."""
+    if not cls.name or cls.name in REWARDS:
+        raise ValueError(f"reward name {cls.name!r} is empty or taken")
+    REWARDS[cls.name] = cls
+    return cls
+
+
+def reward_names() -> list[str]:
+    return sorted(REWARDS)
+
+
+def make_reward(name: str, preset: Preset | None = None, **overrides: object) -> Reward:
+    """Build a registered reward.
+
+    :param name: a name in :data:`REWARDS`.
+    :param preset: fills the config's ``n_th`` (if it has one) from the furniture preset.
+    :param overrides: config fields to set, e.g. ``n_th=20``.
+    :raises ValueError: unknown name (listing the valid ones) or unknown config field.
+    """
+    cls = REWARDS.get(name)
+    if cls is None:
+        raise ValueError(f"unknown reward {name!r}; valid: {reward_names()}")
+    fields = {f.name for f in dataclasses.fields(cls.Config)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"reward {name!r} has no settings {unknown}; it has {sorted(fields)}")
+    values: dict[str, object] = {}
+    if preset is not None and "n_th" in fields:
+        values["n_th"] = preset.n_th
+    values.update(overrides)
+    return cls(cls.Config(**values))

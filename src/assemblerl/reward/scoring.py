@@ -1,0 +1,243 @@
+"""Point clouds, registration and measures of an assembly state (paper Sect. III-E).
+
+:class:`CloudScorer` turns an :class:`~assemblerl.assembly.state.AssemblyState` into a
+:class:`Score`: it samples the partial cloud P^t from the parts in the seed's component
+(always ``n_points`` points, area-weighted, so the density drops as parts are added, as
+the paper relies on), registers it onto the target cloud P^T (sampled once from the
+assembled furniture) and computes incompleteness, incorrectness and Chamfer distance.
+
+Two registration modes:
+
+* ``"official"``: the official AssembleRL code's: point-to-point ICP with every point
+  corresponding (5 m), up to 2000 iterations, started from the assembly's current pose.
+  The environment moves the assembly by the result after an accepted step, so the next
+  registration starts aligned.
+* ``"robust"`` (default): independent of the initial pose. The cloud is sampled in the
+  seed's frame, so the score depends on the set of connections only. The global
+  multi-start search (:func:`~assemblerl.geometry.registration.multi_start`) runs once,
+  on the seed alone, and its ``n_anchor`` best poses start every later registration
+  (:func:`~assemblerl.geometry.registration.refine_starts`: ICP on a subsample from
+  each, the best at full resolution). The seed is in every partial assembly, so the
+  best fit of a partial assembly lies near a good fit of its seed; the starts cover the
+  seed's symmetric fits (a table top turned over).
+* ``"global"``: the full multi-start search
+  (:func:`~assemblerl.geometry.registration.robust_register`) for every state: the
+  reference ``robust`` approximates, several times slower.
+
+Scores are memoised by a canonical key (the set of connections; in ``official`` mode
+also the assembly's pose, which ICP starts from) in a bounded LRU cache: with fixed
+initial poses a state reached again costs a dictionary lookup, and a cached score is the
+very object an uncached computation returned.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from assemblerl.assembly.state import AssemblyState
+from assemblerl.furniture.model import Furniture
+from assemblerl.geometry.measures import Measures, build_tree, compute_measures
+from assemblerl.geometry.registration import (
+    ICPConfig,
+    MultiStartConfig,
+    TargetIndex,
+    icp,
+    multi_start,
+    refine_starts,
+    robust_register,
+)
+from assemblerl.geometry.sampling import PartSampler
+from assemblerl.geometry.transforms import transform_points
+
+REGISTRATION_MODES = ("official", "robust", "global")
+
+
+@dataclass(frozen=True)
+class ScorerConfig:
+    """How states are scored."""
+
+    n_points: int = 5000
+    """Points of P^t and of P^T."""
+    d_th: float = 0.015
+    """Incorrectness threshold, metres (Euclidean)."""
+    registration: str = "robust"
+    """``"official"`` or ``"robust"`` (see the module docstring)."""
+    sample_seed: int = 0
+    """Seed of the target cloud and (with the connection set) of every partial cloud."""
+    cache_size: int = 2048
+    """Scores kept in the LRU cache; 0 disables it."""
+    icp: ICPConfig = field(default_factory=ICPConfig)
+    """ICP of ``official`` mode and of the final refinement of ``robust`` mode."""
+    search: MultiStartConfig = field(default_factory=MultiStartConfig)
+    """Multi-start search of ``robust`` and ``global`` modes."""
+    n_anchor: int = 4
+    """``robust`` mode: best poses of the seed's global search that start every
+    registration."""
+
+    def __post_init__(self) -> None:
+        if self.registration not in REGISTRATION_MODES:
+            raise ValueError(
+                f"unknown registration {self.registration!r}; valid: {list(REGISTRATION_MODES)}"
+            )
+        if self.n_points < 10 or self.d_th <= 0.0 or self.cache_size < 0 or self.n_anchor < 1:
+            raise ValueError(f"invalid scorer settings: {self}")
+
+
+@dataclass(frozen=True, eq=False)
+class Score:
+    """Registration and measures of one state.
+
+    Attributes
+    ----------
+    measures : Measures of the registered P^t against P^T
+    transformation : (4, 4) float
+        Registration result: maps the sampled cloud (world frame in ``official`` mode,
+        the seed's frame in ``robust`` mode) onto the target.
+    distances : (n,) float32
+        Distance of every registered point of P^t to P^T.
+    labels : (n,) int16
+        Part of every point of P^t.
+    n_iterations : int
+        ICP iterations of the (final) registration.
+    """
+
+    measures: Measures
+    transformation: np.ndarray
+    distances: np.ndarray
+    labels: np.ndarray
+    n_iterations: int
+
+    def __post_init__(self) -> None:
+        for name in ("transformation", "distances", "labels"):
+            getattr(self, name).setflags(write=False)
+
+    def part_distances(self, part: int) -> np.ndarray:
+        """Distances to P^T of the points of P^t sampled on ``part``."""
+        return self.distances[self.labels == part]
+
+
+@dataclass
+class CacheStats:
+    hits: int = 0
+    misses: int = 0
+
+    @property
+    def hit_rate(self) -> float:
+        total = self.hits + self.misses
+        return self.hits / total if total else 0.0
+
+
+class CloudScorer:
+    """Scores assembly states of one furniture against its target cloud.
+
+    :param furniture: the furniture (its seed is the anchor of every state).
+    :param config: sizes, thresholds, registration mode and cache.
+    """
+
+    def __init__(self, furniture: Furniture, config: ScorerConfig | None = None) -> None:
+        self.furniture = furniture
+        self.config = config or ScorerConfig()
+        self.sampler = PartSampler([p.mesh for p in furniture.parts])
+        n = self.config.n_points
+        self.target = self.sampler.sample(
+            range(furniture.n_parts), furniture.target_poses(), n, seed=self.config.sample_seed
+        )
+        self.target.setflags(write=False)
+        self.target_tree = build_tree(self.target)
+        extent = self.target.max(axis=0) - self.target.min(axis=0)
+        self.scale = float(np.linalg.norm(extent))
+        """Diagonal of the target cloud's bounding box, metres."""
+        self._index: TargetIndex | None = None
+        self._anchors: np.ndarray | None = None
+        self._cache: OrderedDict[object, Score] = OrderedDict()
+        self.stats = CacheStats()
+
+    @property
+    def index(self) -> TargetIndex:
+        """Voxel index of the target for the multi-start search (built on first use)."""
+        if self._index is None:
+            self._index = TargetIndex.build(
+                self.target, self.target_tree, search=self.config.search
+            )
+        return self._index
+
+    def anchors(self, state: AssemblyState) -> np.ndarray:
+        """(n_anchor, 4, 4) best global poses of the seed alone, in its frame (computed once)."""
+        if self._anchors is None:
+            seed_only = AssemblyState.initial(self.furniture, state.poses)
+            source, _ = self.sample_partial(seed_only)
+            poses, _ = multi_start(
+                source, self.target_tree, self.target, self.config.search, self.index
+            )
+            self._anchors = poses[: self.config.n_anchor]
+        return self._anchors
+
+    def _key(self, state: AssemblyState) -> object:
+        key = tuple(sorted(state.connection_key()))
+        if self.config.registration == "official":
+            return key, np.round(state.poses[state.seed], 9).tobytes()
+        return key
+
+    def _sample_seed(self, state: AssemblyState) -> np.random.SeedSequence:
+        flat = [v for conn in sorted(state.connection_key()) for v in conn]
+        return np.random.SeedSequence([self.config.sample_seed, 1, len(flat), *flat])
+
+    def score(self, state: AssemblyState) -> Score:
+        """The score of ``state`` (from the cache when it was computed before)."""
+        if self.config.cache_size == 0:
+            self.stats.misses += 1
+            return self._compute(state)
+        key = self._key(state)
+        hit = self._cache.get(key)
+        if hit is not None:
+            self._cache.move_to_end(key)
+            self.stats.hits += 1
+            return hit
+        self.stats.misses += 1
+        result = self._cache[key] = self._compute(state)
+        if len(self._cache) > self.config.cache_size:
+            self._cache.popitem(last=False)
+        return result
+
+    def clear_cache(self) -> None:
+        self._cache.clear()
+        self.stats = CacheStats()
+
+    def sample_partial(self, state: AssemblyState) -> tuple[np.ndarray, np.ndarray]:
+        """P^t of ``state`` and the part of every point: world frame in ``official``
+        mode, the seed's frame in ``robust`` mode."""
+        parts = state.assembled_parts
+        poses = state.poses[parts]
+        if self.config.registration != "official":
+            poses = np.linalg.solve(state.poses[state.seed], poses)
+        rng = np.random.default_rng(self._sample_seed(state))
+        return self.sampler.sample_labeled(parts, poses, self.config.n_points, seed=rng)
+
+    def _compute(self, state: AssemblyState) -> Score:
+        source, labels = self.sample_partial(state)
+        cfg = self.config
+        if cfg.registration == "official":
+            result = icp(source, self.target_tree, self.target, cfg.icp)
+        elif cfg.registration == "robust":
+            starts = self.anchors(state)
+            result = refine_starts(
+                source, self.target_tree, self.target, starts, cfg.icp, cfg.search
+            )[0]
+        else:
+            result = robust_register(
+                source, self.target_tree, self.target, cfg.icp, cfg.search, self.index
+            )
+        moved = transform_points(result.transformation, source)
+        measures = compute_measures(
+            moved, self.target, self.target_tree, cfg.d_th, partial_to_target=result.distances
+        )
+        return Score(
+            measures=measures,
+            transformation=np.array(result.transformation, dtype=np.float64),
+            distances=result.distances.astype(np.float32),
+            labels=labels.astype(np.int16),
+            n_iterations=result.n_iterations,
+        )
