@@ -5,17 +5,24 @@ threshold ``n_th`` and the number of points of both clouds; ``d_th`` = 1.5 cm an
 10 steps per episode for all (paper Sect. IV). :data:`PAPER_PRESETS` holds them, keyed
 by the XML name; :data:`SHORT_NAMES` gives the short names used in the paper's tables.
 
-Any other furniture gets :func:`derived_preset`: the largest part as seed (the paper's
-rule), 5000 points, ``n_th`` = 0.2% of the points (10 at 5000, the most common paper
-value), ``d_th`` = 1.5 cm and ``max(10, 2 (N - 1))`` steps, so that furniture with more
-parts than the paper's still leave room for a few wasted steps.
+Any other furniture gets :func:`derived_preset`, from its geometry: the largest part as
+seed (the paper's rule); as many points as give one point per (8 mm)^2 of surface, in
+steps of 1000 and within the paper's 5000..10000; ``n_th`` twice the sampling noise
+(points of one sample of the assembled furniture farther than ``d_th`` from another
+sample: what a perfect assembly already scores), at least 10; ``d_th`` = 1.5 cm; and
+``max(10, 2 (N - 1))`` steps, so that furniture with more parts than the paper's still
+leave room for a few wasted steps.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import numpy as np
+
 from assemblerl.furniture.model import Furniture
+from assemblerl.geometry.measures import build_tree, incorrectness
+from assemblerl.geometry.sampling import PartSampler
 
 
 @dataclass(frozen=True)
@@ -76,14 +83,31 @@ def resolve_name(name: str) -> str:
     return SHORT_NAMES.get(name, name)
 
 
-def derived_preset(furniture: Furniture, n_points: int = 5000) -> Preset:
+SPACING = 0.008
+"""Surface per point of a derived preset is SPACING^2 (metres)."""
+
+
+def sampling_noise(furniture: Furniture, n_points: int, d_th: float = 0.015) -> int:
+    """Points of one sample of the assembled furniture farther than ``d_th`` from another
+    independent sample of the same size (seeds fixed)."""
+    sampler = PartSampler([p.mesh for p in furniture.parts])
+    parts, poses = range(furniture.n_parts), furniture.target_poses()
+    a = sampler.sample(parts, poses, n_points, seed=1001)
+    b = sampler.sample(parts, poses, n_points, seed=1002)
+    return incorrectness(b, build_tree(a), d_th)
+
+
+def derived_preset(furniture: Furniture, n_points: int | None = None) -> Preset:
     """Settings for a furniture the paper did not use (see the module docstring)."""
-    n = furniture.n_parts
+    if n_points is None:
+        area = sum(p.area for p in furniture.parts)
+        n_points = int(np.clip(round(area / SPACING**2, -3), 5000, 10000))
+    noise = sampling_noise(furniture, n_points)
     return Preset(
         seed_part=None,
-        n_th=max(1, round(0.002 * n_points)),
+        n_th=max(10, 2 * noise),
         n_points=n_points,
-        max_steps=max(10, 2 * (n - 1)),
+        max_steps=max(10, 2 * (furniture.n_parts - 1)),
     )
 
 
@@ -98,6 +122,6 @@ def preset_for(furniture: Furniture | str, **overrides: object) -> Preset:
     if preset is None:
         if isinstance(furniture, str):
             raise KeyError(f"no paper preset for {name!r}; paper names: {sorted(SHORT_NAMES)}")
-        preset = derived_preset(furniture)
+        preset = derived_preset(furniture, overrides.get("n_points"))  # type: ignore[arg-type]
     changes = {k: v for k, v in overrides.items() if v is not None}
     return replace(preset, **changes) if changes else preset

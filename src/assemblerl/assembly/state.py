@@ -97,6 +97,18 @@ class AssemblyState:
     def assembled_parts(self) -> list[int]:
         return [int(i) for i in np.flatnonzero(self.in_assembly)]
 
+    def relative_poses(self, furniture: Furniture) -> np.ndarray:
+        """(N, 4, 4) poses in the seed's frame of the assembled parts (identity for the
+        others), recomposed from the connections' site frames alone: bit-for-bit the
+        same for the same set of connections, whatever the world poses or the order the
+        connections were made in (each part hangs from the one it was joined to)."""
+        rel = np.tile(np.eye(4), (len(self.poses), 1, 1))
+        for c in self.connections:
+            site_fixed = furniture.parts[c.fixed].sites[c.site_fixed].pose
+            site_free = furniture.parts[c.free].sites[c.site_free].pose
+            rel[c.free] = rel[c.fixed] @ site_fixed @ invert_pose(site_free)
+        return rel
+
     def connection_key(self) -> frozenset[tuple[int, int, int, int]]:
         """Canonical key of the set of connections (order of making them ignored)."""
         return frozenset(c.key() for c in self.connections)

@@ -92,12 +92,15 @@ class AssemblyEnv(gym.Env):
     k * S + l`` over pairs ``i < j`` (see :mod:`assemblerl.assembly.actions`).
 
     ## Observation Space
-    ``Dict``: ``node_features`` ((1 + S) N, 256) float32: part nodes 0..N-1 hold the
-    part encoder's feature of the part's cloud in its own frame; site node
-    ``N + S i + k`` is one-hot at ``S i + k``. ``adjacency`` ((1 + S) N, (1 + S) N)
-    float32: part-site edges and one site-site edge per connection made, symmetric, no
-    self loops. ``action_mask`` (n_actions,) int8: 1 for the actions that attach a part
-    (also :meth:`action_masks` for sb3-contrib's MaskablePPO).
+    ``Dict``: ``node_features``, the ((1 + S) N, 256) float32 node matrix: part nodes
+    0..N-1 hold the part encoder's feature of the part's cloud in its own frame; site
+    node ``N + S i + k`` is one-hot at ``S i + k``. ``adjacency``, the ((1 + S) N,
+    (1 + S) N) float32 matrix of part-site edges and one site-site edge per connection
+    made, symmetric, no self loops. ``action_mask`` (n_actions,) int8: 1 for the actions
+    that attach a part (also :meth:`action_masks` for sb3-contrib's MaskablePPO). With
+    ``obs_layout="flat"`` (default) the two matrices come row-major flattened to 1-D,
+    which SB3's checker asks for and :class:`assemblerl.policy.AssemblyGCNExtractor`
+    reshapes; ``obs_layout="matrix"`` keeps them 2-D.
 
     ## Rewards
     Chosen by name (``reward=``, see :mod:`assemblerl.reward`); the named terms are in
@@ -121,7 +124,7 @@ class AssemblyEnv(gym.Env):
     ``"descriptor"`` or a :class:`PartEncoder`), ``encoder_weights``, ``preset`` and
     the overrides ``n_points``, ``n_th``, ``d_th``, ``max_steps``, ``seed_part``,
     ``scatter`` (``"fixed"`` or ``"episode"``), ``sites_per_part``, ``cache_size``,
-    ``reward_kwargs``.
+    ``reward_kwargs``, ``obs_layout``.
 
     ## Version History
     * v0: first version.
@@ -149,9 +152,13 @@ class AssemblyEnv(gym.Env):
         cache_size: int = 2048,
         sample_seed: int = 0,
         reward_kwargs: dict[str, Any] | None = None,
+        obs_layout: str = "flat",
         render_mode: str | None = None,
     ) -> None:
         super().__init__()
+        if obs_layout not in ("flat", "matrix"):
+            raise ValueError(f"obs_layout must be 'flat' or 'matrix', got {obs_layout!r}")
+        self.obs_layout = obs_layout
         if scatter not in ("fixed", "episode"):
             raise ValueError(f"scatter must be 'fixed' or 'episode', got {scatter!r}")
         if isinstance(furniture, Furniture):
@@ -194,12 +201,16 @@ class AssemblyEnv(gym.Env):
         self._base_adjacency = self._part_site_adjacency()
         self.n_actions = n_actions(n, s)
         self.action_space = spaces.Discrete(self.n_actions)
+        flat = obs_layout == "flat"
+        nodes, adj = (self._n_nodes, FEATURE_DIM), (self._n_nodes, self._n_nodes)
+        # finite bounds (gymnasium warns on infinite ones): the features are fixed per env
+        bound = float(2.0 ** np.ceil(np.log2(max(1.0, np.abs(self._base_features).max()))))
         self.observation_space = spaces.Dict(
             {
                 "node_features": spaces.Box(
-                    -np.inf, np.inf, (self._n_nodes, FEATURE_DIM), np.float32
+                    -bound, bound, (nodes[0] * nodes[1],) if flat else nodes, np.float32
                 ),
-                "adjacency": spaces.Box(0.0, 1.0, (self._n_nodes, self._n_nodes), np.float32),
+                "adjacency": spaces.Box(0.0, 1.0, (adj[0] * adj[1],) if flat else adj, np.float32),
                 "action_mask": spaces.MultiBinary(self.n_actions),
             }
         )
@@ -236,11 +247,20 @@ class AssemblyEnv(gym.Env):
         for c in self.state.connections:
             a, b = self._site_node(c.fixed, c.site_fixed), self._site_node(c.free, c.site_free)
             adjacency[a, b] = adjacency[b, a] = 1.0
+        features = self._base_features.copy()
+        if self.obs_layout == "flat":
+            features, adjacency = features.reshape(-1), adjacency.reshape(-1)
         return {
-            "node_features": self._base_features.copy(),
+            "node_features": features,
             "adjacency": adjacency,
             "action_mask": self.action_masks().astype(np.int8),
         }
+
+    def cache_stats(self) -> dict[str, float]:
+        """Score cache hits, misses and hit rate since the env was made (not in ``info``,
+        which must not depend on what earlier episodes computed)."""
+        stats = self.scorer.stats
+        return {"hits": stats.hits, "misses": stats.misses, "hit_rate": stats.hit_rate}
 
     def action_masks(self) -> np.ndarray:
         """(n_actions,) bool: the actions that attach a part (for MaskablePPO)."""
@@ -334,5 +354,4 @@ class AssemblyEnv(gym.Env):
             "sr_a": evaluation.sr_a,
             "label_sr_con": evaluation.label_sr_con,
             "n_assembled": self.state.n_assembled,
-            "cache_hit_rate": self.scorer.stats.hit_rate,
         }
