@@ -9,6 +9,12 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from assemblerl.cli_run import (
+    benchmark_command,
+    evaluate_command,
+    report_command,
+    train_command,
+)
 from assemblerl.errors import AssemblerlError
 from assemblerl.furniture.library import DEFAULT_FURNITURE, list_furniture, load_furniture
 from assemblerl.furniture.mjcf import DEFAULT_SITES_PER_PART
@@ -141,6 +147,12 @@ def export(
 
     furniture = _load(name, library, sites_per_part)
     console.print(f"wrote {export_mjcf(furniture, out)}")
+
+
+app.command("train")(train_command)
+app.command("evaluate")(evaluate_command)
+app.command("benchmark")(benchmark_command)
+app.command("report")(report_command)
 
 
 def main() -> None:  # pragma: no cover - console entry point

@@ -107,9 +107,11 @@ class AssemblyEnv(gym.Env):
     ``info["reward_terms"]`` and sum to the reward.
 
     ## Starting State
-    Parts scattered by :func:`scatter_poses` from the ``reset`` seed. By default the
-    poses are drawn once (at the first reset) and kept for every later episode, the
-    paper's protocol; ``scatter="episode"`` draws them anew at every reset.
+    Parts scattered by :func:`scatter_poses`. By default the poses are drawn once and
+    kept for every later episode, the paper's protocol: from ``pose_seed`` if given
+    (so that vectorised copies of the env, reset with different seeds, share them),
+    else from the seed of the first (or any later seeded) ``reset``. With
+    ``scatter="episode"`` they are drawn anew at every reset from the env's RNG.
 
     ## Episode End
     Terminated when every part is assembled or the reward ends it (Alg. 1: neither part
@@ -123,7 +125,7 @@ class AssemblyEnv(gym.Env):
     ``registration`` (``"robust"`` or ``"official"``), ``encoder`` (``"pointnet2"``,
     ``"descriptor"`` or a :class:`PartEncoder`), ``encoder_weights``, ``preset`` and
     the overrides ``n_points``, ``n_th``, ``d_th``, ``max_steps``, ``seed_part``,
-    ``scatter`` (``"fixed"`` or ``"episode"``), ``sites_per_part``, ``cache_size``,
+    ``scatter`` (``"fixed"`` or ``"episode"``), ``pose_seed``, ``sites_per_part``, ``cache_size``,
     ``reward_kwargs``, ``obs_layout``.
 
     ## Version History
@@ -151,6 +153,7 @@ class AssemblyEnv(gym.Env):
         sites_per_part: int = 6,
         cache_size: int = 2048,
         sample_seed: int = 0,
+        pose_seed: int | None = None,
         reward_kwargs: dict[str, Any] | None = None,
         obs_layout: str = "flat",
         render_mode: str | None = None,
@@ -179,6 +182,7 @@ class AssemblyEnv(gym.Env):
                 "one-hot site features"
             )
         self.scatter = scatter
+        self.pose_seed = pose_seed
         self.scatter_config = scatter_config
         self.reward_fn = make_reward(reward, self.preset, **(reward_kwargs or {}))
         self.scorer = CloudScorer(
@@ -274,8 +278,12 @@ class AssemblyEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
-        if self._initial_poses is None or self.scatter == "episode" or seed is not None:
+        if self.scatter == "episode":
             self._initial_poses = scatter_poses(self.furniture, self.np_random, self.scatter_config)
+        elif self._initial_poses is None or (seed is not None and self.pose_seed is None):
+            fixed = self.pose_seed is not None
+            rng = np.random.default_rng(self.pose_seed) if fixed else self.np_random
+            self._initial_poses = scatter_poses(self.furniture, rng, self.scatter_config)
         self.state = AssemblyState.initial(self.furniture, self._initial_poses)
         self._steps = 0
         self._score = self.scorer.score(self.state)

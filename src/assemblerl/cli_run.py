@@ -1,0 +1,208 @@
+"""``assemblerl train | evaluate | assemble``: training runs from the command line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from assemblerl.errors import AssemblerlError
+from assemblerl.furniture.procedural import DEFAULT_FURNITURE
+
+console = Console(width=110)
+
+OptionalPath = Optional[Path]  # noqa: UP045 - typer needs Optional on Python 3.10
+OptionalInt = Optional[int]  # noqa: UP045
+OptionalStr = Optional[str]  # noqa: UP045
+
+
+def _fail(exc: Exception) -> None:
+    console.print(f"[red]error:[/red] {exc}")
+    raise typer.Exit(2)
+
+
+def train_command(
+    furniture: Annotated[
+        str, typer.Argument(help="Furniture name (short paper names need --library).")
+    ] = DEFAULT_FURNITURE,
+    reward: Annotated[str, typer.Option(help="Reward name.")] = "assemblerl",
+    steps: Annotated[int, typer.Option(help="Environment steps.")] = 4000,
+    seed: Annotated[int, typer.Option(help="Seed of poses, policy and sampling.")] = 0,
+    masked: Annotated[bool, typer.Option(help="MaskablePPO with action masks.")] = False,
+    n_envs: Annotated[int, typer.Option(help="Vectorised environments.")] = 1,
+    library: Annotated[OptionalPath, typer.Option(help="Folder of IKEA XMLs.")] = None,
+    out: Annotated[Path, typer.Option(help="Parent folder of run directories.")] = Path("runs"),
+    registration: Annotated[str, typer.Option(help="robust or official.")] = "robust",
+    encoder: Annotated[str, typer.Option(help="pointnet2 or descriptor.")] = "pointnet2",
+    encoder_weights: Annotated[
+        OptionalPath, typer.Option(help="PointNet++ state dict (PyG layout).")
+    ] = None,
+    n_points: Annotated[OptionalInt, typer.Option(help="Points per cloud (preset).")] = None,
+    eval_every: Annotated[int, typer.Option(help="Steps between evaluations.")] = 256,
+    stop_when_solved: Annotated[
+        bool, typer.Option(help="Stop at the first correct assembly.")
+    ] = False,
+    resume: Annotated[
+        OptionalPath, typer.Option(help="Continue this run directory where it stopped.")
+    ] = None,
+) -> None:
+    """Train a policy with PPO; writes a run directory (config, metrics, models, logs)."""
+    from assemblerl.training import TrainConfig, train
+    from assemblerl.training import resume as resume_run
+
+    try:
+        if resume is not None:
+            run_dir = resume_run(resume)
+        else:
+            config = TrainConfig(
+                furniture=furniture,
+                reward=reward,
+                library=None if library is None else str(library),
+                steps=steps,
+                seed=seed,
+                masked=masked,
+                n_envs=n_envs,
+                registration=registration,
+                encoder=encoder,
+                encoder_weights=None if encoder_weights is None else str(encoder_weights),
+                n_points=n_points,
+                eval_every=eval_every,
+                stop_when_solved=stop_when_solved,
+            )
+            run_dir = train(config, out)
+    except (AssemblerlError, ValueError, FileNotFoundError) as exc:
+        _fail(exc)
+    _print_summary(run_dir)
+
+
+def _print_summary(run_dir: Path) -> None:
+    import json
+
+    summary = json.loads((run_dir / "summary.json").read_text())
+    last = summary["last_evaluation"] or {}
+    solved = summary["first_solved_step"]
+    console.print(f"run directory: {run_dir}")
+    console.print(
+        f"{summary['timesteps']} steps in {summary['wall_time']:.0f} s; last evaluation: "
+        f"SR_con {last.get('sr_con', 0):.2f}, SR_a {last.get('sr_a', 0):.0f}, "
+        f"reward {last.get('episode_reward', 0):.1f}"
+    )
+    if solved is None:
+        console.print("not yet assembled correctly by the deterministic policy")
+    else:
+        console.print(
+            f"first correct assembly at step {solved} ({summary['first_solved_seconds']:.0f} s)"
+        )
+
+
+def evaluate_command(
+    run_dir: Annotated[Path, typer.Argument(help="A run directory of `assemblerl train`.")],
+    episodes: Annotated[int, typer.Option(help="Sampled episodes.")] = 20,
+    model: Annotated[str, typer.Option(help="best_model.zip or final_model.zip.")] = (
+        "best_model.zip"
+    ),
+    seed: Annotated[int, typer.Option(help="Seed of the action sampling.")] = 0,
+) -> None:
+    """SR_con and SR_a (geometric and label ground truth) of a trained policy."""
+    from assemblerl.evaluation import evaluate_policy
+    from assemblerl.training import CONFIG_FILE, TrainConfig, load_model, make_env_fn
+
+    try:
+        config = TrainConfig.load(run_dir / CONFIG_FILE)
+        policy = load_model(run_dir / model, masked=config.masked)
+        env = make_env_fn(config)()
+        env.reset(seed=config.seed)
+        rows = evaluate_policy(policy, env, episodes=episodes, seed=seed)
+    except (AssemblerlError, ValueError, FileNotFoundError) as exc:
+        _fail(exc)
+    table = Table(title=f"{config.furniture} / {config.reward} / {config.algorithm}")
+    for col in (
+        "rollouts",
+        "episodes",
+        "SR_con",
+        "SR_a",
+        "SR_con (labels)",
+        "SR_a (labels)",
+        "reward",
+        "length",
+    ):
+        table.add_column(col)
+    for r in rows:
+        table.add_row(
+            r.mode,
+            str(r.episodes),
+            f"{r.sr_con:.3f}",
+            f"{r.sr_a:.3f}",
+            f"{r.label_sr_con:.3f}",
+            f"{r.label_sr_a:.3f}",
+            f"{r.reward:.2f} ± {r.reward_std:.2f}",
+            f"{r.length:.1f}",
+        )
+    console.print(table)
+
+
+def benchmark_command(
+    table: Annotated[str, typer.Option(help="1, 2, 3 or all.")] = "1",
+    seeds: Annotated[int, typer.Option(help="Seeds per cell (0..seeds-1).")] = 3,
+    steps: Annotated[int, typer.Option(help="Environment steps per run.")] = 4000,
+    library: Annotated[OptionalPath, typer.Option(help="Folder of the paper's XMLs.")] = None,
+    furniture: Annotated[
+        Optional[list[str]],  # noqa: UP045
+        typer.Option(help="Furniture (repeat the option); default the paper's 11."),
+    ] = None,
+    out: Annotated[Path, typer.Option(help="Grid directory.")] = Path("grid"),
+    backend: Annotated[str, typer.Option(help="local or ray.")] = "local",
+    address: Annotated[OptionalStr, typer.Option(help="Ray cluster address.")] = None,
+    workers: Annotated[OptionalInt, typer.Option(help="Parallel runs (default: cores).")] = None,
+    masked: Annotated[bool, typer.Option(help="MaskablePPO.")] = False,
+    registration: Annotated[str, typer.Option(help="robust or official.")] = "robust",
+    encoder: Annotated[str, typer.Option(help="pointnet2 or descriptor.")] = "pointnet2",
+    stop_when_solved: Annotated[
+        bool, typer.Option(help="Stop a run at its first correct assembly.")
+    ] = False,
+) -> None:
+    """Run the paper's experiment grid (finished cells are skipped, killed ones resumed)."""
+    import time
+
+    from assemblerl.experiments import PAPER_FURNITURE, make_grid, parse_tables, run_grid
+    from assemblerl.training import TrainConfig
+
+    try:
+        cells = make_grid(parse_tables(table), seeds, furniture or list(PAPER_FURNITURE))
+        base = TrainConfig(
+            library=None if library is None else str(library),
+            steps=steps,
+            masked=masked,
+            registration=registration,
+            encoder=encoder,
+            stop_when_solved=stop_when_solved,
+        )
+        console.print(f"{len(cells)} cells -> {out} ({backend} backend)")
+        start = time.perf_counter()
+        results = run_grid(cells, out, base, backend=backend, workers=workers, address=address)
+    except (AssemblerlError, ValueError, FileNotFoundError) as exc:
+        _fail(exc)
+    skipped = sum(r.skipped for r in results)
+    console.print(
+        f"{len(results)} cells ({skipped} already finished) in "
+        f"{time.perf_counter() - start:.0f} s; `assemblerl report {out}` writes the tables"
+    )
+
+
+def report_command(
+    grid_dir: Annotated[Path, typer.Argument(help="Grid directory of `assemblerl benchmark`.")],
+    out: Annotated[
+        OptionalPath, typer.Option(help="Folder for the report (default: grid).")
+    ] = None,
+) -> None:
+    """Markdown report, CSV and plots of a grid, next to the paper's numbers."""
+    from assemblerl.report import write_report
+
+    try:
+        path = write_report(grid_dir, out)
+    except (AssemblerlError, ValueError, FileNotFoundError) as exc:
+        _fail(exc)
+    console.print(f"wrote {path}")

@@ -1,0 +1,121 @@
+"""Rollouts of a policy and their success rates (SR_con, SR_a; paper Sect. IV)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from assemblerl.env.assembly_env import AssemblyEnv
+
+
+class Policy(Protocol):
+    def predict(self, observation: Any, deterministic: bool = ..., **kwargs: Any) -> Any: ...
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One episode: return, length, success by geometry and by labels, what happened."""
+
+    total_reward: float
+    length: int
+    sr_con: float
+    sr_a: bool
+    label_sr_con: float
+    actions: tuple[int, ...] = ()
+    rewards: tuple[float, ...] = ()
+    infos: tuple[dict[str, Any], ...] = field(default=(), repr=False)
+
+    @property
+    def label_sr_a(self) -> bool:
+        return self.label_sr_con == 1.0
+
+
+def _is_masked(policy: Any) -> bool:
+    try:
+        from sb3_contrib import MaskablePPO
+    except ImportError:  # pragma: no cover - sb3-contrib is a dependency
+        return False
+    return isinstance(policy, MaskablePPO)
+
+
+def run_episode(
+    policy: Policy | Callable[[AssemblyEnv, dict], int],
+    env: AssemblyEnv,
+    deterministic: bool = True,
+    seed: int | None = None,
+) -> EpisodeResult:
+    """Play one episode of ``env`` with ``policy`` (an SB3 model, masked or not, or a
+    function ``(env, obs) -> action``). The env keeps its initial poses unless ``seed``
+    redraws them."""
+    obs, _ = env.reset(seed=seed)
+    masked = _is_masked(policy)
+    actions, rewards, infos = [], [], []
+    done = False
+    while not done:
+        if callable(policy) and not hasattr(policy, "predict"):
+            action = int(policy(env, obs))
+        elif masked:
+            action = int(
+                policy.predict(obs, deterministic=deterministic, action_masks=env.action_masks())[0]
+            )
+        else:
+            action = int(policy.predict(obs, deterministic=deterministic)[0])
+        obs, reward, terminated, truncated, info = env.step(action)
+        actions.append(action)
+        rewards.append(float(reward))
+        infos.append(info)
+        done = terminated or truncated
+    last = infos[-1]
+    return EpisodeResult(
+        total_reward=float(np.sum(rewards)),
+        length=len(actions),
+        sr_con=float(last["sr_con"]),
+        sr_a=bool(last["sr_a"]),
+        label_sr_con=float(last["label_sr_con"]),
+        actions=tuple(actions),
+        rewards=tuple(rewards),
+        infos=tuple(infos),
+    )
+
+
+@dataclass(frozen=True)
+class EvaluationRow:
+    mode: str
+    episodes: int
+    sr_con: float
+    sr_a: float
+    label_sr_con: float
+    label_sr_a: float
+    reward: float
+    reward_std: float
+    length: float
+
+
+def summarize(mode: str, results: list[EpisodeResult]) -> EvaluationRow:
+    rewards = [r.total_reward for r in results]
+    return EvaluationRow(
+        mode=mode,
+        episodes=len(results),
+        sr_con=float(np.mean([r.sr_con for r in results])),
+        sr_a=float(np.mean([r.sr_a for r in results])),
+        label_sr_con=float(np.mean([r.label_sr_con for r in results])),
+        label_sr_a=float(np.mean([r.label_sr_a for r in results])),
+        reward=float(np.mean(rewards)),
+        reward_std=float(np.std(rewards)),
+        length=float(np.mean([r.length for r in results])),
+    )
+
+
+def evaluate_policy(
+    policy: Policy, env: AssemblyEnv, episodes: int = 10, seed: int = 0
+) -> list[EvaluationRow]:
+    """A deterministic episode (with fixed initial poses every deterministic episode is
+    the same) and ``episodes`` sampled ones, the action sampling seeded by ``seed``."""
+    deterministic = [run_episode(policy, env, deterministic=True)]
+    if hasattr(policy, "set_random_seed"):
+        policy.set_random_seed(seed)
+    sampled = [run_episode(policy, env, deterministic=False) for _ in range(episodes)]
+    return [summarize("deterministic", deterministic), summarize("sampled", sampled)]
