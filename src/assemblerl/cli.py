@@ -9,6 +9,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from assemblerl.cli_assemble import assemble_command
 from assemblerl.cli_run import (
     benchmark_command,
     evaluate_command,
@@ -153,6 +154,7 @@ app.command("train")(train_command)
 app.command("evaluate")(evaluate_command)
 app.command("benchmark")(benchmark_command)
 app.command("report")(report_command)
+app.command("assemble")(assemble_command)
 
 
 def main() -> None:  # pragma: no cover - console entry point

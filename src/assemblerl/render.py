@@ -25,6 +25,39 @@ def _simplified(part, max_faces: int) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(mesh.vertices), faces
 
 
+_TAB10, _TAB20 = plt.get_cmap("tab10").colors, plt.get_cmap("tab20").colors
+PART_PALETTE = tuple(_TAB10[i] for i in (0, 1, 4, 5, 6, 8, 9)) + tuple(
+    _TAB20[i] for i in (1, 3, 9, 11, 13, 17, 19)
+)
+"""Part colours of the step pictures: tab10 without its green and red (which mark a
+correct / wrong step there), then lighter tab20 shades of the same hues."""
+
+
+def part_color(index: int) -> tuple[float, float, float]:
+    """The colour of part ``index`` in every step picture (:data:`PART_PALETTE`)."""
+    return PART_PALETTE[index % len(PART_PALETTE)]
+
+
+def part_triangles(part, max_faces: int = 20000) -> np.ndarray:
+    """(F, 3, 3) float triangles of ``part``'s mesh in its own frame (at most
+    ``max_faces``, a fixed subset of bigger meshes)."""
+    vertices, faces = _simplified(part, max_faces)
+    return vertices[faces]
+
+
+def feature_edges(part, angle_deg: float = 20.0, max_edges: int = 4000) -> np.ndarray:
+    """(E, 2, 3) float segments of ``part``'s mesh, in its own frame, where two faces
+    meet at more than ``angle_deg`` (the outline of a box, the rims of a cylinder); at
+    most ``max_edges``, a fixed subset of more."""
+    mesh = part.mesh
+    sharp = mesh.face_adjacency_angles > np.deg2rad(angle_deg)
+    edges = np.asarray(mesh.face_adjacency_edges)[sharp]
+    if len(edges) > max_edges:
+        keep = np.random.default_rng(0).choice(len(edges), max_edges, replace=False)
+        edges = edges[np.sort(keep)]
+    return np.asarray(mesh.vertices)[edges]
+
+
 def draw_assembly(
     ax,
     furniture: Furniture,

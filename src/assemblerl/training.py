@@ -185,6 +185,9 @@ def _atomic(path: Path) -> Iterator[Path]:
     tmp = Path(name)
     try:
         yield tmp
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files; results are for sharing
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

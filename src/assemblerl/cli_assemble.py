@@ -1,0 +1,131 @@
+"""``assemblerl assemble``: the assembly plan of a trained policy, with pictures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich import box
+from rich.console import Console
+from rich.table import Table
+
+from assemblerl.errors import AssemblerlError
+
+console = Console(width=110)
+
+PLAN_FILE = "plan.json"
+STEPS_DIR = "steps"
+MEASURES_FILE = "measures.png"
+TRAINING_FILE = "training.png"
+SHEET_FILE = "steps.png"
+
+
+def _fail(exc: Exception) -> None:
+    console.print(f"[red]error:[/red] {exc}")
+    raise typer.Exit(2)
+
+
+def assemble_command(
+    run_dir: Annotated[Path, typer.Argument(help="A run directory of `assemblerl train`.")],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Folder for plan.json and the pictures.")
+    ] = Path("assembly"),
+    model: Annotated[str, typer.Option(help="best_model.zip or final_model.zip.")] = (
+        "best_model.zip"
+    ),
+    deterministic: Annotated[
+        bool, typer.Option(help="Most likely actions (else sampled ones).")
+    ] = True,
+) -> None:
+    """Play one episode of a trained policy and write its assembly plan (plan.json),
+    one picture per step (steps/), all steps in one image (steps.png), the reward and
+    the two measures per step (measures.png) and the training curves (training.png)."""
+    import torch
+
+    from assemblerl.plan import make_plan, write_plan
+    from assemblerl.plots import (
+        plot_assembly_steps,
+        plot_contact_sheet,
+        plot_measures,
+        plot_training,
+    )
+    from assemblerl.training import CONFIG_FILE, TrainConfig, load_model, make_env_fn, read_metrics
+
+    threads = torch.get_num_threads()
+    try:
+        if not run_dir.is_dir():
+            raise FileNotFoundError(f"{run_dir}: no such run directory")
+        config = TrainConfig.load(run_dir / CONFIG_FILE)
+        # the run's torch threads, as in training: with 2 busy cores the policy's
+        # orthogonal initialisation alone takes seconds on more threads than 1
+        torch.set_num_threads(config.torch_threads)
+        policy = load_model(run_dir / model, masked=config.masked)
+        env = make_env_fn(config)()
+        env.reset(seed=config.seed)
+        plan = make_plan(policy, env, deterministic=deterministic)
+        rows = read_metrics(run_dir)
+    except (AssemblerlError, ValueError, FileNotFoundError, KeyError) as exc:
+        _fail(exc)
+    finally:
+        torch.set_num_threads(threads)
+    write_plan(plan, out / PLAN_FILE)
+    steps = plot_assembly_steps(env.furniture, plan, out / STEPS_DIR)
+    plot_contact_sheet(env.furniture, plan, out / SHEET_FILE)
+    plot_measures(plan, out / MEASURES_FILE)
+    title = f"{config.furniture} / {config.reward} / {config.algorithm}"
+    plot_training(rows, out / TRAINING_FILE, title=title)
+    _print_plan(plan, title)
+    console.print(
+        f"wrote {out / PLAN_FILE}, {len(steps)} step pictures in {out / STEPS_DIR}, "
+        f"{SHEET_FILE}, {MEASURES_FILE}, {TRAINING_FILE}"
+    )
+
+
+def _print_plan(plan, title: str) -> None:
+    table = Table(
+        title=f"{title}: {len(plan.steps)} steps",
+        caption="* distractor site; ground truth: never seen by the policy",
+        box=box.SIMPLE_HEAVY,
+    )
+    for col in (
+        "step",
+        "action",
+        "part -> onto",
+        "sites",
+        "reward",
+        "incompl.\n(cm)",
+        "incorr.\n(points)",
+        "ground truth",
+    ):
+        table.add_column(col, no_wrap=True)
+    for s in plan.steps:
+        sites = f"{_site(s.site_name, s.site_real)} -> {_site(s.onto_site_name, s.onto_site_real)}"
+        if s.attached:
+            result = "[green]correct[/green]" if s.correct else "[red]wrong[/red]"
+        else:
+            result = f"[yellow]invalid ({s.outcome.replace('_', ' ')})[/yellow]"
+        table.add_row(
+            str(s.step),
+            str(s.action),
+            f"{s.part_name} -> {s.onto_name}",
+            sites,
+            f"{s.reward:+.1f}",
+            f"{100 * s.incompleteness:.1f}",
+            str(s.incorrectness),
+            result,
+        )
+    console.print(table)
+    verdict = (
+        "[green]assembled correctly[/green]" if plan.sr_a else "[red]not assembled correctly[/red]"
+    )
+    console.print(
+        f"{verdict}: SR_con {plan.sr_con:.2f} (labels {plan.label_sr_con:.2f}), "
+        f"total reward {plan.total_reward:+.1f}, ended: {plan.ended_by}"
+    )
+
+
+def _site(name: str, real: bool) -> str:
+    """``"seat-leg,0,90,conn_site4_fake1"`` -> ``"site4_fake1*"`` (* distractor)."""
+    short = name.split(",")[-1].strip().removeprefix("conn_")
+    return short if real else f"{short}*"
