@@ -4,6 +4,7 @@ A reimplementation of *AssembleRL: Learning to Assemble Furniture from Their Poi
 (Aslan et al., IROS 2022, https://arxiv.org/abs/2209.07468).
 """
 
+from assemblerl import registration  # noqa: F401  (registers the gymnasium ids)
 from assemblerl.errors import (
     AssemblerlError,
     FurnitureFormatError,

@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from assemblerl.cli_assemble import assemble_command
+from assemblerl.cli_encoder import encoder_app
 from assemblerl.cli_run import (
     benchmark_command,
     evaluate_command,
@@ -155,6 +156,7 @@ app.command("evaluate")(evaluate_command)
 app.command("benchmark")(benchmark_command)
 app.command("report")(report_command)
 app.command("assemble")(assemble_command)
+app.add_typer(encoder_app, name="encoder")
 
 
 def main() -> None:  # pragma: no cover - console entry point

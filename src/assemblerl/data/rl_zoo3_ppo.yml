@@ -1,6 +1,6 @@
 # rl-zoo3 hyperparameters for assemblerl's environments (PPO, the paper's algorithm).
 #   python -m rl_zoo3.train --algo ppo --env assemblerl/ProcTable-v0 \
-#       --gym-packages assemblerl.env -conf <this file>
+#       --gym-packages assemblerl -conf <this file>
 # rl-zoo3 evaluates policy_kwargs as Python: the import gives the paper's GCN + 2x256 MLP.
 assemblerl/ProcTable-v0:
   n_timesteps: 4000

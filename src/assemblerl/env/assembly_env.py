@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from assemblerl.assembly.actions import decode, n_actions
 from assemblerl.assembly.state import AssemblyState, Outcome
-from assemblerl.features.encoders import PartEncoder, make_encoder
+from assemblerl.features.encoders import DEFAULT_WEIGHTS, PartEncoder, make_encoder
 from assemblerl.features.parts import part_features
 from assemblerl.furniture.library import load_furniture
 from assemblerl.furniture.model import Furniture
@@ -72,6 +72,18 @@ def scatter_poses(
     return poses
 
 
+def _encoder_kwargs(name: str, weights: str | os.PathLike[str] | None) -> dict[str, Any]:
+    """PointNet++ weights: None -> the file shipped with the package, ``"random"`` -> a
+    fixed random initialisation, else a state-dict file."""
+    if name != "pointnet2":
+        if weights is not None:
+            raise ValueError(f"encoder {name!r} takes no weights (got {weights})")
+        return {}
+    if weights is None:
+        return {"weights": DEFAULT_WEIGHTS}
+    return {"weights": None} if str(weights) == "random" else {"weights": Path(weights)}
+
+
 def _default_library(library: str | os.PathLike[str] | None) -> str | os.PathLike[str] | None:
     return library if library is not None else os.environ.get(LIBRARY_ENV) or None
 
@@ -123,7 +135,9 @@ class AssemblyEnv(gym.Env):
     ``"lack"`` work), ``reward``, ``library`` (folder of IKEA XMLs; default the
     ``ASSEMBLERL_LIBRARY`` environment variable, else the procedural library),
     ``registration`` (``"robust"`` or ``"official"``), ``encoder`` (``"pointnet2"``,
-    ``"descriptor"`` or a :class:`PartEncoder`), ``encoder_weights``, ``preset`` and
+    the default, ``"descriptor"`` or a :class:`PartEncoder`), ``encoder_weights``
+    (PointNet++ state dict; default the weights shipped with the package, ``"random"``
+    for a fixed random initialisation), ``preset`` and
     the overrides ``n_points``, ``n_th``, ``d_th``, ``max_steps``, ``seed_part``,
     ``scatter`` (``"fixed"`` or ``"episode"``), ``pose_seed``, ``sites_per_part``, ``cache_size``,
     ``reward_kwargs``, ``obs_layout``.
@@ -140,7 +154,7 @@ class AssemblyEnv(gym.Env):
         reward: str = "assemblerl",
         library: str | os.PathLike[str] | None = None,
         registration: str = "robust",
-        encoder: str | PartEncoder = "descriptor",
+        encoder: str | PartEncoder = "pointnet2",
         encoder_weights: str | os.PathLike[str] | None = None,
         preset: Preset | None = None,
         n_points: int | None = None,
@@ -197,8 +211,7 @@ class AssemblyEnv(gym.Env):
         )
         self.ground_truth = GroundTruth(self.furniture)
         if isinstance(encoder, str):
-            kwargs = {} if encoder_weights is None else {"weights": Path(encoder_weights)}
-            encoder = make_encoder(encoder, **kwargs)
+            encoder = make_encoder(encoder, **_encoder_kwargs(encoder, encoder_weights))
         self.encoder = encoder
         self._n_nodes = (1 + s) * n
         self._base_features = self._node_features(part_features(self.furniture, encoder))

@@ -2,11 +2,13 @@
 
 from assemblerl.features.descriptors import DESCRIPTOR_DIM, as_point_cloud, part_descriptor
 from assemblerl.features.encoders import (
+    DEFAULT_WEIGHTS,
     ENCODERS,
     NORMALIZATIONS,
     DescriptorEncoder,
     PartEncoder,
     PointNet2Encoder,
+    default_weights_path,
     make_encoder,
     normalize_cloud,
 )
@@ -21,6 +23,7 @@ from assemblerl.features.pointnet2 import (
 )
 
 __all__ = [
+    "DEFAULT_WEIGHTS",
     "DESCRIPTOR_DIM",
     "ENCODERS",
     "NORMALIZATIONS",
@@ -32,6 +35,7 @@ __all__ = [
     "PointNet2Encoder",
     "SAModule",
     "as_point_cloud",
+    "default_weights_path",
     "fps",
     "load_encoder_weights",
     "make_encoder",

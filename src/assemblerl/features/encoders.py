@@ -7,11 +7,13 @@ do not depend on the absolute size or position of a part; :class:`DescriptorEnco
 works on the raw cloud (its histograms are scale-free, a few scalars carry the size).
 
 ``make_encoder("pointnet2", weights=...)`` / ``make_encoder("descriptor")`` build them by
-name.
+name; ``weights="default"`` is the PointNet++ pretrained by this package
+(:func:`default_weights_path`).
 """
 
 from __future__ import annotations
 
+import importlib.resources
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -24,17 +26,30 @@ from assemblerl.features.descriptors import DESCRIPTOR_DIM, as_point_cloud, part
 from assemblerl.features.pointnet2 import PointNet2, load_encoder_weights
 
 __all__ = [
+    "DEFAULT_WEIGHTS",
     "ENCODERS",
     "NORMALIZATIONS",
     "DescriptorEncoder",
     "PartEncoder",
     "PointNet2Encoder",
+    "default_weights_path",
     "make_encoder",
     "normalize_cloud",
 ]
 
 FEATURE_DIM = 256
 NORMALIZATIONS = ("cube", "sphere", "none")
+DEFAULT_WEIGHTS = "default"
+"""``PointNet2Encoder(weights=DEFAULT_WEIGHTS)`` loads :func:`default_weights_path`."""
+
+
+def default_weights_path() -> Path:
+    """The PointNet++ weights shipped in the package, ``assemblerl/data/pointnet2_assemblerl.pt``.
+
+    Pretrained on generated shapes by :func:`assemblerl.features.pretrain.pretrain`; the
+    JSON file next to it records the command, the settings and the accuracies.
+    """
+    return Path(str(importlib.resources.files("assemblerl") / "data" / "pointnet2_assemblerl.pt"))
 
 
 @runtime_checkable
@@ -76,9 +91,10 @@ def normalize_cloud(points: np.ndarray, mode: str = "cube") -> np.ndarray:
 class PointNet2Encoder:
     """PointNet++ (PyG example) features: the 256-d layer of :meth:`PointNet2.embed`.
 
-    :param weights: a state-dict file (see :func:`load_encoder_weights`), or None for a
-        fixed random initialisation drawn under ``torch.manual_seed(seed)`` (the global
-        torch RNG is left untouched). ``pretrained`` tells which.
+    :param weights: a state-dict file (see :func:`load_encoder_weights`), ``"default"``
+        for the weights shipped with the package (:func:`default_weights_path`), or None
+        for a fixed random initialisation drawn under ``torch.manual_seed(seed)`` (the
+        global torch RNG is left untouched). ``pretrained`` tells which.
     :param n_points: points per part fed to the network. Clouds with more points are
         subsampled without replacement, clouds with fewer are padded by repeating
         randomly chosen points (duplicates do not change FPS centres or max pooling
@@ -128,6 +144,8 @@ class PointNet2Encoder:
         if num_threads is not None and num_threads < 1:
             raise ValueError(f"num_threads must be >= 1 or None, got {num_threads}")
         self.num_threads = num_threads
+        if isinstance(weights, str) and weights == DEFAULT_WEIGHTS:
+            weights = default_weights_path()
         self.weights: Path | None = None if weights is None else Path(weights)
         if self.weights is not None:
             model = load_encoder_weights(self.weights)
