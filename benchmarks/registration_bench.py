@@ -9,6 +9,10 @@ seed and displaced, as the reward sees it:
 * ``reset``: the official code's initial placement scale (~8 deg, ~20 cm);
 * ``robust_register``: any pose.
 
+``fast_icp`` is the coarse-to-fine ICP of the scorer's ``official`` and ``robust`` modes
+(voxel-lookup steps on a subsample, Anderson ICP on a larger one, exact full
+resolution).
+
 Run: ``python benchmarks/registration_bench.py`` (tree queries are single-threaded).
 """
 
@@ -22,7 +26,13 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from assemblerl.geometry.measures import build_tree, compute_measures
-from assemblerl.geometry.registration import ICPConfig, TargetIndex, icp, robust_register
+from assemblerl.geometry.registration import (
+    ICPConfig,
+    TargetIndex,
+    fast_icp,
+    icp,
+    robust_register,
+)
 from assemblerl.geometry.sampling import PartSampler
 from assemblerl.geometry.transforms import make_pose, random_pose, transform_points
 
@@ -77,6 +87,11 @@ def _cases(n: int, rng: np.random.Generator) -> list[tuple[str, Callable[[], obj
         source = transform_points(_offset(rng, degrees, metres), source0)
         add_icp(f"icp {name} plain (Open3D loop)", source, ICPConfig())
         add_icp(f"icp {name} anderson=5", source, ICPConfig(anderson=5))
+        fast = fast_icp(source, tree, target, index=index)
+        note = f"{fast.n_iterations} full-res it, rmse {1e3 * fast.inlier_rmse:.2f} mm"
+        cases.append(
+            (f"fast_icp {name}", lambda s=source: fast_icp(s, tree, target, index=index), note)
+        )
     result = icp(source, tree, target)
     partial = transform_points(result.transformation, source)
     cases.append(("compute_measures", lambda: compute_measures(partial, target, tree), ""))

@@ -12,13 +12,17 @@ from assemblerl.reward import REWARDS, StepContext, make_reward, reward_names
 from assemblerl.reward.scoring import Score
 
 
-def score(incompleteness: float, incorrectness: int = 0, chamfer: float = 0.1, parts=None):
+def score(incompleteness, incorrectness=0, chamfer=0.1, parts=None, points=None):
     """A Score with given measures; ``parts`` maps part -> point distances."""
     parts = parts or {0: [0.0] * 10}
     labels = np.concatenate([[p] * len(d) for p, d in parts.items()]).astype(np.int16)
     dist = np.concatenate([np.asarray(d, float) for d in parts.values()]).astype(np.float32)
+    if points is None:  # parts spread along x, 1 m apart: no overlap
+        points = np.zeros((len(dist), 3), np.float32)
+        points[:, 0] = labels
+        points[:, 1] = np.arange(len(dist)) * 1e-3
     m = Measures(incompleteness, incorrectness, chamfer, chamfer / 2, len(dist), 100)
-    return Score(m, np.eye(4), dist, labels, 1)
+    return Score(m, np.eye(4), dist, labels, 1, np.asarray(points, np.float32))
 
 
 def attach(prev: Score, now: Score, **kw) -> StepContext:
@@ -108,12 +112,32 @@ def test_baselines_read_ground_truth():
 
 
 def test_plus_judges_every_part_on_its_own_points():
-    reward = make_reward("assemblerl-plus", tolerance=0.02, quantile=0.5)
+    reward = make_reward("assemblerl-plus")  # 1 m furniture: median <= 12.5 mm, far 30 mm
     prev = score(0.05)
-    good = score(0.04, 900, parts={0: [0.001] * 900, 1: [0.018] * 10})  # 1 m furniture
-    bad = score(0.04, 3, parts={0: [0.001] * 997, 1: [0.1] * 3})  # 3 points far: small part
+    good = score(0.04, 900, parts={0: [0.001] * 900, 1: [0.012] * 100})
     assert reward.step(attach(prev, good, scale=1.0)).reward == 5.0
+    # a small part entirely misplaced: 3 points only, far below any global count
+    bad = score(0.04, 3, parts={0: [0.001] * 997, 1: [0.1] * 3})
     assert reward.step(attach(prev, bad, scale=1.0)).reward == -5.0
-    assert reward.step(attach(prev, good, scale=0.5)).reward == -5.0  # relative tolerance
-    r = reward.step(attach(prev, score(0.05), scale=1.0))
-    assert (r.reward, r.terminated) == (-10.0, True)
+    # the same offsets are too large for a furniture half the size (relative tolerance)
+    assert reward.step(attach(prev, good, scale=0.5)).reward == -5.0
+    # a wrong part dragging the registration: earlier parts end up far
+    dragged = score(0.04, 0, parts={0: [0.05] * 500 + [0.0] * 500, 1: [0.001] * 100})
+    assert reward.step(attach(prev, dragged, scale=1.0)).reward == -5.0
+    # a part on top of another one: on the target surface, but overlapping
+    on_top = score(0.04, 0, parts={0: [0.001] * 100, 1: [0.001] * 100})
+    stacked = np.asarray(on_top.points).copy()
+    stacked[on_top.labels == 1] = stacked[on_top.labels == 0]
+    assert (
+        reward.step(
+            attach(
+                prev,
+                score(0.04, 0, parts={0: [0.001] * 100, 1: [0.001] * 100}, points=stacked),
+                scale=1.0,
+            )
+        ).reward
+        == -5.0
+    )
+    # no incompleteness test: a step that does not lower it is judged on its parts only
+    r = reward.step(attach(prev, score(0.06, 0, parts={0: [0.001] * 10, 1: [0.001] * 10})))
+    assert (r.reward, r.terminated) == (5.0, False)

@@ -145,7 +145,8 @@ def _table1(records) -> str:
     out = io.StringIO()
     out.write(
         "| furniture | parts | complexity (paper: correct / all) | all sequences (Eq. 3) | "
-        "SR_con paper | SR_con assemblerl | SR_con assemblerl-plus | first solved (steps) |\n"
+        "SR_con paper | SR_con assemblerl | SR_con assemblerl-plus | "
+        "first solved by assemblerl-plus (steps, per seed) |\n"
     )
     out.write("|---|---|---|---|---|---|---|---|\n")
     groups = _by(records, "furniture", "reward")
@@ -213,7 +214,7 @@ def plot_curves(records: list[RunRecord], out: Path) -> Path:
             length = min(len(c) for c in curves)
             steps = [c[i]["timesteps"] for i in range(length) for c in curves[:1]]
             values = np.mean([[c[i]["sr_con"] for i in range(length)] for c in curves], axis=0)
-            ax.plot(steps, values, label=reward)
+            ax.plot(steps, values, marker="o", markersize=3, label=reward)
         ax.set_title(name)
         ax.set_xlabel("environment steps")
         ax.set_ylabel("SR_con (deterministic)")

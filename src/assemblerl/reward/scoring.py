@@ -6,7 +6,7 @@
 the paper relies on), registers it onto the target cloud P^T (sampled once from the
 assembled furniture) and computes incompleteness, incorrectness and Chamfer distance.
 
-Two registration modes:
+Three registration modes:
 
 * ``"official"``: the official AssembleRL code's: point-to-point ICP with every point
   corresponding (5 m), up to 2000 iterations, started from the assembly's current pose.
@@ -16,13 +16,30 @@ Two registration modes:
   seed's frame, so the score depends on the set of connections only. The global
   multi-start search (:func:`~assemblerl.geometry.registration.multi_start`) runs once,
   on the seed alone, and its ``n_anchor`` best poses start every later registration
-  (:func:`~assemblerl.geometry.registration.refine_starts`: ICP on a subsample from
-  each, the best at full resolution). The seed is in every partial assembly, so the
-  best fit of a partial assembly lies near a good fit of its seed; the starts cover the
-  seed's symmetric fits (a table top turned over).
+  (:func:`~assemblerl.geometry.registration.refine_starts`: voxel-lookup ICP of a
+  subsample from each, the best by exact subsample score refined at full resolution).
+  The seed is in every partial assembly, so the best fit of a partial assembly lies
+  near a good fit of its seed; the starts cover the seed's symmetric fits (a table top
+  turned over).
 * ``"global"``: the full multi-start search
   (:func:`~assemblerl.geometry.registration.robust_register`) for every state: the
   reference ``robust`` approximates, several times slower.
+
+Speed (``ScorerConfig.fast``, on by default): ``official`` and ``robust`` modes refine
+coarse to fine (:func:`~assemblerl.geometry.registration.fast_icp`): a few ICP steps of
+a 500-point subsample on a voxel lookup of the target, an Anderson-accelerated ICP of a
+2000-point subsample, then the exact full-resolution ICP with Open3D's stopping rule.
+The result meets the reference's stopping rule at full resolution, like the reference
+(``fast=None``: the plain full-resolution loop from the same start), but not at the
+same pose: point-to-point ICP creeps along flat valleys (a board sliding on its face)
+while the rmse changes by less than 1e-6 m per step, so both stop somewhere on them.
+The measures differ slightly: on correct steps of the audit sequences incompleteness
+by less than 3e-4 m (mostly ~1e-5 m) and incorrectness by at most max(5, 2%) points,
+as ``tests/test_scoring.py`` checks; wrong steps, whose fit is poor and flat, differ
+more. Alg. 1's decisions agree on the audit sequences except near ties, wrong steps
+whose incompleteness changes by less than ~1e-4 m, below what either stopping point
+resolves (``benchmarks/env_step.py`` prints the agreement table). ``fast=None`` gives
+the reference's decisions exactly, at the reference's cost.
 
 Scores are memoised by a canonical key (the set of connections; in ``official`` mode
 also the assembly's pose, which ICP starts from) in a bounded LRU cache: with fixed
@@ -41,9 +58,11 @@ from assemblerl.assembly.state import AssemblyState
 from assemblerl.furniture.model import Furniture
 from assemblerl.geometry.measures import Measures, build_tree, compute_measures
 from assemblerl.geometry.registration import (
+    FastICPConfig,
     ICPConfig,
     MultiStartConfig,
     TargetIndex,
+    fast_icp,
     icp,
     multi_start,
     refine_starts,
@@ -76,6 +95,12 @@ class ScorerConfig:
     n_anchor: int = 4
     """``robust`` mode: best poses of the seed's global search that start every
     registration."""
+    fast: FastICPConfig | None = field(default_factory=FastICPConfig)
+    """Coarse-to-fine refinement (:func:`~assemblerl.geometry.registration.fast_icp`)
+    of ``official`` and ``robust`` modes; None scores with the exact full-resolution
+    reference instead: the plain ICP loop (Open3D's) in ``official`` mode, the
+    subsample refinement from every anchor in ``robust`` mode. Both reach a
+    full-resolution ICP fixed point; see the module docstring for how they agree."""
 
     def __post_init__(self) -> None:
         if self.registration not in REGISTRATION_MODES:
@@ -102,6 +127,8 @@ class Score:
         Part of every point of P^t.
     n_iterations : int
         ICP iterations of the (final) registration.
+    points : (n, 3) float32 or None
+        The registered P^t (rewards that judge parts by their points use it).
     """
 
     measures: Measures
@@ -109,14 +136,23 @@ class Score:
     distances: np.ndarray
     labels: np.ndarray
     n_iterations: int
+    points: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        for name in ("transformation", "distances", "labels"):
-            getattr(self, name).setflags(write=False)
+        for name in ("transformation", "distances", "labels", "points"):
+            if getattr(self, name) is not None:
+                getattr(self, name).setflags(write=False)
 
     def part_distances(self, part: int) -> np.ndarray:
         """Distances to P^T of the points of P^t sampled on ``part``."""
         return self.distances[self.labels == part]
+
+
+def decisions(previous: Score, score: Score, n_th: int) -> tuple[bool, bool]:
+    """Alg. 1's two decisions on a step from ``previous`` to ``score``: did
+    incompleteness decrease, and is incorrectness within ``n_th``."""
+    m = score.measures
+    return m.incompleteness < previous.measures.incompleteness, m.incorrectness <= n_th
 
 
 @dataclass
@@ -178,7 +214,7 @@ class CloudScorer:
     def _key(self, state: AssemblyState) -> object:
         key = tuple(sorted(state.connection_key()))
         if self.config.registration == "official":
-            return key, np.round(state.poses[state.seed], 9).tobytes()
+            return key, state.poses[state.in_assembly].tobytes()
         return key
 
     def _sample_seed(self, state: AssemblyState) -> np.random.SeedSequence:
@@ -202,6 +238,10 @@ class CloudScorer:
             self._cache.popitem(last=False)
         return result
 
+    def evict(self, state: AssemblyState) -> None:
+        """Forget the cached score of ``state`` (if any), e.g. to time an uncached step."""
+        self._cache.pop(self._key(state), None)
+
     def clear_cache(self) -> None:
         self._cache.clear()
         self.stats = CacheStats()
@@ -210,21 +250,27 @@ class CloudScorer:
         """P^t of ``state`` and the part of every point: world frame in ``official``
         mode, the seed's frame in ``robust`` mode."""
         parts = state.assembled_parts
-        poses = state.poses[parts]
-        if self.config.registration != "official":
-            poses = np.linalg.solve(state.poses[state.seed], poses)
+        if self.config.registration == "official":
+            poses = state.poses[parts]
+        else:
+            poses = state.relative_poses(self.furniture)[parts]
         rng = np.random.default_rng(self._sample_seed(state))
         return self.sampler.sample_labeled(parts, poses, self.config.n_points, seed=rng)
 
     def _compute(self, state: AssemblyState) -> Score:
         source, labels = self.sample_partial(state)
         cfg = self.config
-        if cfg.registration == "official":
+        if cfg.registration == "official" and cfg.fast is None:
             result = icp(source, self.target_tree, self.target, cfg.icp)
+        elif cfg.registration == "official":
+            result = fast_icp(
+                source, self.target_tree, self.target, cfg.icp, cfg.fast, index=self.index
+            )
         elif cfg.registration == "robust":
             starts = self.anchors(state)
+            index = None if cfg.fast is None else self.index
             result = refine_starts(
-                source, self.target_tree, self.target, starts, cfg.icp, cfg.search
+                source, self.target_tree, self.target, starts, cfg.icp, cfg.search, cfg.fast, index
             )[0]
         else:
             result = robust_register(
@@ -240,4 +286,5 @@ class CloudScorer:
             distances=result.distances.astype(np.float32),
             labels=labels.astype(np.int16),
             n_iterations=result.n_iterations,
+            points=moved.astype(np.float32),
         )

@@ -1,0 +1,325 @@
+"""Cost of an environment step on the paper's furniture, and whether the fast
+registration keeps Alg. 1's decisions (timings only: no asserts).
+
+For every furniture of ``/work/shared/furniture/assemblerl`` (paper presets: 5000 or
+10000 points) and registration mode, the attaching steps are the ground-truth oracle's:
+correct orders (:func:`~assemblerl.oracle.correct_sequences`) and, at every state along
+them, a few wrong attaching actions (:func:`~assemblerl.oracle.split_actions`). Each is
+timed through ``AssemblyEnv.step``:
+
+* ``step``: uncached (its score evicted first): median and p90 ms, wall clock, and the
+  CPU ms of the scoring alone (``score``; the rest of a step is ground truth for
+  ``info`` and the observation);
+* ``cached``: the same step again (its score now cached), and the scorer's lookup
+  alone (``hit``);
+* ``invalid``: an action that attaches nothing;
+* ``random``: steps per second of a uniformly random policy over the whole action space
+  (valid and invalid), cache on, as in training;
+* ``peak``: the process's peak resident memory so far (``ru_maxrss``).
+
+Reference: the official implementation (Open3D ICP) measured on this machine, median ms
+per attaching step; ``x`` is its time over our uncached ``step`` median.
+
+Agreement: on the same audit states, the decisions of Alg. 1 (incompleteness decreased?
+incorrectness <= n_th?) of ``official`` mode against the exact full-resolution reference
+(``ScorerConfig(fast=None)``: plain ICP to Open3D's convergence on all points), and of
+``robust`` mode against ``global`` mode, with the largest measure differences.
+
+Run: ``python benchmarks/env_step.py [--furniture lack] [--repeat 2] [--quick]``. The
+machine is shared: timings are noisy, CPU time (``score``) less so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import resource
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from assemblerl.assembly.actions import decode
+from assemblerl.assembly.state import AssemblyState
+from assemblerl.env.assembly_env import AssemblyEnv
+from assemblerl.oracle import correct_sequences, split_actions
+from assemblerl.presets import SHORT_NAMES
+from assemblerl.reward.scoring import CloudScorer, Score, decisions
+
+LIBRARY = Path("/work/shared/furniture/assemblerl")
+REFERENCE_MS = {
+    "agne": 67,
+    "bernhard": 97,
+    "bertil": 69,
+    "ivar_chair": 57,
+    "mikael": 76,
+    "ivar_shelf": 90,
+    "liden": 92,
+    "swivel": 76,
+    "klubbo": 178,
+    "lack": 242,
+    "tvunit": 210,
+}
+"""Official implementation (Open3D), median ms per attaching step, on this machine."""
+REFERENCE_PEAK_MB = 600
+
+
+@dataclasses.dataclass(frozen=True)
+class Options:
+    n_sequences: int
+    n_wrong: int
+    repeat: int
+    random_steps: int
+    modes: tuple[str, ...]
+
+
+def _timed(fn: Callable[[], object]) -> tuple[float, float]:
+    """Wall and CPU seconds of one call."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def _env(name: str, mode: str) -> AssemblyEnv:
+    return AssemblyEnv(furniture=name, library=str(LIBRARY), registration=mode, reward="assemblerl")
+
+
+def _replay(env: AssemblyEnv, prefix: list[int]) -> None:
+    env.reset(seed=0)
+    for action in prefix:
+        env.step(action)
+
+
+def _child(env: AssemblyEnv, action: int) -> AssemblyState:
+    f = env.furniture
+    assert env.state is not None
+    return env.state.apply(f, decode(action, f.n_parts, f.sites_per_part))[0]
+
+
+def _sequences(env: AssemblyEnv, opts: Options) -> list[list[int]]:
+    env.reset(seed=0)
+    assert env.state is not None
+    rng = np.random.default_rng(0)
+    return list(correct_sequences(env.ground_truth, env.state, rng, opts.n_sequences))
+
+
+def time_steps(env: AssemblyEnv, sequences: list[list[int]], opts: Options) -> dict[str, list]:
+    """Timings (seconds) of the audit steps of ``env`` (see the module docstring)."""
+    out: dict[str, list] = {"step": [], "score": [], "cached": [], "hit": []}
+    rng = np.random.default_rng(1)
+    for seq in sequences:
+        for depth, action in enumerate(seq):
+            _replay(env, seq[:depth])
+            assert env.state is not None
+            wrong = split_actions(env.ground_truth, env.state)[1]
+            picks = rng.choice(wrong, min(opts.n_wrong, len(wrong)), replace=False)
+            for a in [action, *(int(w) for w in picks)]:
+                for _ in range(opts.repeat):
+                    _replay(env, seq[:depth])
+                    child = _child(env, a)
+                    env.scorer.evict(child)
+                    out["score"].append(_timed(lambda c=child: env.scorer.score(c))[1])
+                    env.scorer.evict(child)
+                    out["step"].append(_timed(lambda a=a: env.step(a))[0])
+                    _replay(env, seq[:depth])
+                    out["cached"].append(_timed(lambda a=a: env.step(a))[0])
+                    out["hit"].append(_timed(lambda c=child: env.scorer.score(c))[0])
+    return out
+
+
+def time_invalid(env: AssemblyEnv, n: int = 30) -> list[float]:
+    env.reset(seed=0)
+    rng = np.random.default_rng(2)
+    invalid = np.flatnonzero(~env.action_masks())
+    times = []
+    for action in rng.choice(invalid, n):
+        env.reset(seed=0)
+        times.append(_timed(lambda a=int(action): env.step(a))[0])
+    return times
+
+
+def random_policy(env: AssemblyEnv, n_steps: int) -> float:
+    """Steps per second of a uniformly random policy (valid and invalid actions)."""
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    start = time.perf_counter()
+    for _ in range(n_steps):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+    return n_steps / (time.perf_counter() - start)
+
+
+# ---------------------------------------------------------------------- agreement
+
+
+@dataclasses.dataclass
+class Agreement:
+    steps: int = 0
+    incompleteness: int = 0
+    incorrectness: int = 0
+    both: int = 0
+    ref_right: int = 0
+    """Steps the reference judged right (correct step +5, wrong step not +5)..."""
+    both_where_right: int = 0
+    """...and of those, the steps with both decisions equal."""
+    near_ties: int = 0
+    """Disagreements where the reference's incompleteness change was below 1e-4 m."""
+    ref_cpu: list = dataclasses.field(default_factory=list)
+    """CPU seconds of the reference's scores of the audit steps."""
+    d_incompleteness: float = 0.0
+    """Largest |difference| of incompleteness, correct steps (metres)."""
+    d_incorrectness: int = 0
+    """Largest |difference| of incorrectness, correct steps (points)."""
+
+    def add(self, fast: tuple[Score, Score], ref: tuple[Score, Score], n_th: int, ok: bool):
+        a, b = decisions(*fast, n_th), decisions(*ref, n_th)
+        self.steps += 1
+        self.incompleteness += a[0] == b[0]
+        self.incorrectness += a[1] == b[1]
+        self.both += a == b
+        if (b == (True, True)) == ok:
+            self.ref_right += 1
+            self.both_where_right += a == b
+        change = ref[1].measures.incompleteness - ref[0].measures.incompleteness
+        self.near_ties += a[0] != b[0] and abs(change) < 1e-4
+        if ok:
+            m, r = fast[1].measures, ref[1].measures
+            self.d_incompleteness = max(
+                self.d_incompleteness, abs(m.incompleteness - r.incompleteness)
+            )
+            self.d_incorrectness = max(self.d_incorrectness, abs(m.incorrectness - r.incorrectness))
+
+
+def agreement(
+    env: AssemblyEnv, fast: CloudScorer, ref: CloudScorer, sequences: list[list[int]], opts
+) -> Agreement:
+    """Decisions of ``fast`` against ``ref`` on the audit states. In official mode the
+    assembly follows the reference's registration after a step within n_th (as the
+    env does), and both scorers see the same states."""
+    f, n_th = env.furniture, env.preset.n_th
+    official = ref.config.registration == "official"
+    result = Agreement()
+    rng = np.random.default_rng(1)
+    for seq in sequences:
+        env.reset(seed=0)
+        state = env.state
+        assert state is not None
+        parents = fast.score(state), ref.score(state)
+        for action in seq:
+            wrong = split_actions(env.ground_truth, state)[1]
+            picks = rng.choice(wrong, min(opts.n_wrong, len(wrong)), replace=False)
+            for a in [action, *(int(w) for w in picks)]:
+                child = state.apply(f, decode(a, f.n_parts, f.sites_per_part))[0]
+                cpu = time.process_time()
+                reference = ref.score(child)
+                result.ref_cpu.append(time.process_time() - cpu)
+                scores = fast.score(child), reference
+                result.add((parents[0], scores[0]), (parents[1], scores[1]), n_th, a == action)
+            state = state.apply(f, decode(action, f.n_parts, f.sites_per_part))[0]
+            parents = fast.score(state), ref.score(state)
+            if official and parents[1].measures.incorrectness <= n_th:
+                poses = state.poses.copy()
+                poses[state.in_assembly] = parents[1].transformation @ poses[state.in_assembly]
+                state = dataclasses.replace(state, poses=poses)
+    return result
+
+
+# ---------------------------------------------------------------------- report
+
+
+def _ms(values: list[float], q: float = 50) -> float:
+    return 1e3 * float(np.percentile(values, q)) if values else float("nan")
+
+
+def _peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def run(short: str, opts: Options) -> tuple[list[str], list[str]]:
+    name = SHORT_NAMES[short]
+    rows, agree_rows = [], []
+    ref_ms = REFERENCE_MS[short]
+    for mode in opts.modes:
+        env = _env(name, mode)
+        sequences = _sequences(env, opts)
+        t = time_steps(env, sequences, opts)
+        invalid = time_invalid(env)
+        rate = random_policy(env, opts.random_steps)
+        step = _ms(t["step"])
+        rows.append(
+            f"{short:<11}{env.preset.n_points:>6} {mode:<9}{step:8.1f}{_ms(t['step'], 90):7.1f}"
+            f"{_ms(t['score']):8.1f}{_ms(t['cached']):8.2f}{1e6 * np.median(t['hit']):7.1f}"
+            f"{_ms(invalid):8.2f}{rate:8.0f}{ref_ms:6d}{ref_ms / step:6.1f}{_peak_mb():7.0f}"
+        )
+        if mode in ("official", "robust"):
+            cfg = env.scorer.config
+            ref_cfg = (
+                dataclasses.replace(cfg, fast=None)
+                if mode == "official"
+                else dataclasses.replace(cfg, registration="global")
+            )
+            ref = CloudScorer(env.furniture, ref_cfg)
+            fast = CloudScorer(env.furniture, cfg)
+            a = agreement(env, fast, ref, sequences, opts)
+            label = "official vs exact" if mode == "official" else "robust vs global"
+            agree_rows.append(
+                f"{short:<11}{label:<19}{a.steps:6d}{a.incompleteness:6d}{a.incorrectness:6d}"
+                f"{a.both:6d}{a.near_ties:6d}{a.both_where_right:5d}/{a.ref_right:<4d}"
+                f"{a.d_incompleteness:10.1e}{a.d_incorrectness:7d}{_ms(a.ref_cpu):8.1f}"
+            )
+    return rows, agree_rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--furniture", action="append", help="short paper name(s); default all")
+    parser.add_argument("--repeat", type=int, default=1, help="timings per audit step")
+    parser.add_argument("--quick", action="store_true", help="1 order, 1 wrong action per state")
+    parser.add_argument("--global", dest="with_global", action="store_true", help="time global")
+    args = parser.parse_args()
+    modes = ("official", "robust", "global") if args.with_global else ("official", "robust")
+    opts = Options(
+        n_sequences=1 if args.quick else 2,
+        n_wrong=1 if args.quick else 2,
+        repeat=args.repeat,
+        random_steps=60 if args.quick else 200,
+        modes=modes,
+    )
+    names = args.furniture or list(REFERENCE_MS)
+    unknown = sorted(set(names) - set(REFERENCE_MS))
+    if unknown:
+        raise SystemExit(f"unknown furniture {unknown}; valid: {sorted(REFERENCE_MS)}")
+    print(
+        f"{'furniture':<11}{'pts':>6} {'mode':<9}{'step':>8}{'p90':>7}{'score':>8}"
+        f"{'cached':>8}{'hit':>7}{'invalid':>8}{'rand/s':>8}{'o3d':>6}{'x':>6}{'peakMB':>7}"
+    )
+    print(
+        f"{'':<11}{'':>6} {'':<9}{'ms':>8}{'ms':>7}{'cpu ms':>8}{'ms':>8}{'us':>7}{'ms':>8}"
+        f"{'':>8}{'ms':>6}{'':>6}{'':>7}"
+    )
+    all_agree = []
+    for short in names:
+        rows, agree_rows = run(short, opts)
+        for row in rows:
+            print(row, flush=True)
+        all_agree += agree_rows
+    print(f"\nreference peak memory of the official implementation: ~{REFERENCE_PEAK_MB} MB")
+    print("\nAlg. 1 decisions on the same audit states (counts of equal decisions)")
+    print(
+        f"{'furniture':<11}{'pair':<19}{'steps':>6}{'inc':>6}{'cor':>6}{'both':>6}{'ties':>6}"
+        f"{'right':>10}{'max|dinc|':>10}{'|dcor|':>7}{'ref ms':>8}"
+    )
+    print(
+        "inc/cor/both: steps with equal decisions; ties: incompleteness disagreements where"
+        " the reference's change was < 0.1 mm;\nright: equal decisions / steps the reference"
+        " judged right (ground truth); max|dinc| (m), |dcor| (points): correct steps;"
+        "\nref ms: median CPU ms of the reference's score (exact plain ICP / global search)"
+    )
+    for row in all_agree:
+        print(row)
+
+
+if __name__ == "__main__":
+    main()
