@@ -1,13 +1,15 @@
 """Refinement of candidate poses: coarse-to-fine ICP and the multi-start registration.
 
-:func:`fast_icp` reaches the fixed point of the full-resolution ICP of
-:func:`~assemblerl.geometry.icp.icp` from far fewer full-resolution iterations: a few
+:func:`fast_icp` reaches a stopping point of the full-resolution ICP of
+:func:`~assemblerl.geometry.icp.icp` with far fewer full-resolution iterations: a few
 plain ICP steps on a small subsample against the voxel lookup of a
 :class:`~assemblerl.geometry.multistart.TargetIndex` (approximate nearest neighbours in
 one array access), then an Anderson-accelerated exact ICP on a larger subsample, then
-the exact full-resolution ICP with Open3D's stopping rule from there. Every stage is
-deterministic (fixed subsamples); only the last one decides the result, so it is a
-full-resolution ICP fixed point, as the plain loop's, reached from a nearby start.
+the exact full-resolution ICP (Anderson-accelerated, stopping only when a plain step
+changes fitness and rmse by less than Open3D's thresholds) from there. Every stage is
+deterministic (fixed subsamples). The result meets the plain loop's stopping rule, but
+need not be the pose where the plain loop from the same start stops: on a flat valley
+of the ICP objective (a board sliding on its face) the two stop at different places.
 
 :func:`refine_starts` refines several candidate poses and keeps the best;
 :func:`robust_register` chains it after :func:`~assemblerl.geometry.multistart.multi_start`.
@@ -42,9 +44,6 @@ class FastICPConfig:
     it, as does a source that is not larger."""
     subsample_rmse: float = 1e-5
     """rmse-change stopping threshold of the second stage (metres)."""
-    near: float = 0.005
-    """The second stage is skipped when the first one moved no subsample point farther
-    than this (metres): from a start that close the full resolution converges as fast."""
     anderson: int = 5
     """Anderson history of the exact stages, unless the ICP config sets its own."""
     seed: int = 0
@@ -52,8 +51,7 @@ class FastICPConfig:
 
     def __post_init__(self) -> None:
         counts = (self.voxel_points, self.voxel_iterations, self.subsample_points, self.anderson)
-        lengths = (self.voxel_tolerance, self.subsample_rmse, self.near)
-        if min(counts) < 0 or min(lengths) < 0.0 or self.voxel_tolerance == 0.0:
+        if min(counts) < 0 or not (self.voxel_tolerance > 0.0 and self.subsample_rmse > 0.0):
             raise ValueError(f"invalid fast ICP settings: {self}")
 
 
@@ -124,14 +122,10 @@ def fast_icp(
         raise ValueError(f"init must be a finite (4, 4) matrix, got shape {pose.shape}")
     order = np.random.default_rng(fast.seed).permutation(len(src))
     exact = replace(config, anderson=config.anderson or fast.anderson)
-    near = False
     if index is not None and 0 < fast.voxel_points:
         head = src[order[: fast.voxel_points]]
-        start = pose
         pose = voxel_icp(head, pose[None], index, fast.voxel_iterations, fast.voxel_tolerance)[0]
-        shift = head @ (pose[:3, :3] - start[:3, :3]).T + (pose[:3, 3] - start[:3, 3])
-        near = float(np.max(np.abs(shift))) <= fast.near
-    if 0 < fast.subsample_points < len(src) and not near:
+    if 0 < fast.subsample_points < len(src):
         loose = replace(exact, relative_rmse=max(exact.relative_rmse, fast.subsample_rmse))
         head = src[order[: fast.subsample_points]]
         pose = _icp(head, target, target_tree, loose, pose).transformation
