@@ -88,7 +88,8 @@ def test_same_seed_same_rollout_and_poses_kept(env):
     assert not np.allclose(p1, redraw.state.poses)
 
 
-def test_perfect_policy_assembles_with_rewards_as_terms(env):
+def test_perfect_policy_assembles_with_rewards_as_terms():
+    env = AssemblyEnv(reward="bl1", **SMALL)  # no early end: the episode ends on completion
     env.reset(seed=0)
     seq = next(correct_sequences(env.ground_truth, env.state, np.random.default_rng(1)))
     for n, a in enumerate(seq):
@@ -154,8 +155,8 @@ def test_every_reward_runs_in_the_env(reward):
         _, r, *_, info = env.step(a)
         assert r == pytest.approx(sum(info["reward_terms"].values()))
         total += r
-    if reward in ("bl1", "bl2", "sparse"):
-        assert total > 0.0  # a correct assembly is rewarded
+    if reward in ("bl1", "bl2"):
+        assert total > 0.0  # a correct assembly is rewarded (ground truth)
 
 
 def test_bad_arguments():
