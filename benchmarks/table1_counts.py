@@ -1,7 +1,23 @@
 """Table I: combinatorial complexity of the paper's 11 furniture, ours against the paper.
 
 Usage: python benchmarks/table1_counts.py [--library ../shared/furniture/assemblerl] [NAME ...]
-Prints one markdown row per furniture as soon as it is counted.
+
+Prints one markdown row per furniture as soon as it is counted. Columns (all exhaustive
+counts of correct action sequences from the paper's seed part (its preset), see
+:mod:`assemblerl.complexity`):
+
+- ``assembly``: the geometric ground truth as SR_a uses it (one seed symmetry for the whole
+  assembly);
+- ``part``: each part may use its own seed symmetry (the convention of the paper's hand
+  count, e.g. Lack 9216);
+- ``real sites``: ``assembly`` restricted to real (non-distractor) sites;
+- ``label``: label rule only (``a-b`` with ``b-a``), no geometry;
+- ``assemblies``: distinct final assemblies of the ``assembly`` count;
+- ``sym``: seed symmetries found;
+- ``pairs``: site pairs that place a part correctly next to its neighbour at its target
+  pose (real-real + with a distractor); ``--explain`` lists the distractor ones.
+
+``--no-assemblies`` skips the distinct-assembly count (a state search: minutes on Liden).
 """
 
 from __future__ import annotations
@@ -9,8 +25,10 @@ from __future__ import annotations
 import argparse
 import time
 
-from assemblerl.complexity import count_correct_sequences
+from assemblerl.complexity import correct_site_pairs, count_correct_sequences
 from assemblerl.furniture.library import load_furniture
+from assemblerl.groundtruth import GroundTruth, GroundTruthConfig
+from assemblerl.presets import PAPER_PRESETS
 
 PAPER = {  # name: (parts, correct, total) as printed in Table I of the paper
     "chair_agne_0007": (3, "2", "518 (sic; Eq. 3 gives 5184)"),
@@ -31,19 +49,56 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("names", nargs="*", default=list(PAPER))
     parser.add_argument("--library", default="../shared/furniture/assemblerl")
+    parser.add_argument("--explain", action="store_true", help="list distractor pairs")
+    parser.add_argument("--no-assemblies", action="store_true")
     args = parser.parse_args()
-    print("| furniture | parts | paper correct / all | ours correct / all | states | seconds |")
-    print("|---|---|---|---|---|---|")
+    print(
+        "| furniture | parts | paper correct / all | ours: assembly | part | real sites "
+        "| label | assemblies | sym | pairs | all (Eq. 3) | seconds |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in args.names:
         furniture = load_furniture(name, args.library)
+        preset = PAPER_PRESETS.get(furniture.name)
+        if preset is not None and preset.seed_part is not None:
+            furniture = furniture.with_seed(preset.seed_part)  # the paper's seed part
         start = time.perf_counter()
-        result = count_correct_sequences(furniture)
+        strict = GroundTruth(furniture, GroundTruthConfig(symmetry="assembly"))
+        loose = GroundTruth(furniture, GroundTruthConfig(symmetry="part"))
+        main_count = count_correct_sequences(furniture, strict)
+        part = count_correct_sequences(furniture, loose)
+        real = count_correct_sequences(furniture, strict, rule="real-sites")
+        label = count_correct_sequences(furniture, rule="label")
+        assemblies = "-"
+        if not args.no_assemblies:
+            finals = count_correct_sequences(furniture, strict, method="states", assemblies=True)
+            assert finals.correct == main_count.correct
+            assemblies = f"{finals.assemblies:,}"
+        pairs = correct_site_pairs(furniture, strict)
+        n_real = sum(p.real for p in pairs)
         seconds = time.perf_counter() - start
         n, correct, total = PAPER.get(name, (furniture.n_parts, "-", "-"))
         print(
-            f"| {name} | {n} | {correct} / {total} | {result.correct:,} / {result.total:.3g} "
-            f"| {result.states:,} | {seconds:.0f} |",
+            f"| {name} | {n} | {correct} / {total} | {main_count.correct:,} | {part.correct:,} "
+            f"| {real.correct:,} | {label.correct:,} | {assemblies} "
+            f"| {len(strict.seed_symmetries)} | {n_real} + {len(pairs) - n_real} "
+            f"| {main_count.total:.3g} | {seconds:.0f} |",
             flush=True,
+        )
+        if args.explain:
+            _explain(furniture, pairs)
+
+
+def _explain(furniture, pairs) -> None:
+    parts = furniture.parts
+    for p in pairs:
+        if p.real:
+            continue
+        a = parts[p.fixed].sites[p.site_fixed]
+        b = parts[p.free].sites[p.site_free]
+        print(
+            f"    {parts[p.fixed].name}:{a.name.split(',')[-1]} + "
+            f"{parts[p.free].name}:{b.name.split(',')[-1]}: {1000 * p.error:.1f} mm"
         )
 
 

@@ -10,7 +10,7 @@ from assemblerl.assembly.state import AssemblyState
 from assemblerl.complexity import count_correct_sequences, n_sequences
 from assemblerl.furniture.library import load_furniture
 from assemblerl.geometry.transforms import random_pose
-from assemblerl.groundtruth import GroundTruth
+from assemblerl.groundtruth import GroundTruth, GroundTruthConfig
 from conftest import PAPER, needs_shared
 
 
@@ -116,7 +116,96 @@ def test_small_paper_counts(name, expected):
     assert count_correct_sequences(furniture).correct == expected
 
 
-@pytest.mark.slow
 def test_lack_table_i_count(lack):
-    result = count_correct_sequences(lack)
-    assert (result.correct, result.total) == (9216, 967_458_816)
+    """The paper's 9216 under its convention (each leg may use its own seed symmetry: any
+    leg, any free corner, either end); 4! * 4! * 2 = 1152 when the whole assembly must
+    agree on one orientation of the top (what SR_a uses)."""
+    loose = count_correct_sequences(lack, seed_symmetry="part")
+    assert (loose.correct, loose.total) == (9216, 967_458_816)
+    assert loose.seed_symmetry == "part"
+    strict = count_correct_sequences(lack)
+    assert strict.correct == 1152 and strict.seed_symmetry == "assembly"
+
+
+def lack_leg_site(lack, leg, suffix):
+    return next(i for i, s in enumerate(lack.parts[leg].sites) if s.name.endswith(suffix))
+
+
+def test_lack_legs_up_and_down_is_not_a_table(lack):
+    """Two legs joined by their real site (pointing down), two by the distractor at their
+    other end (pointing up through the top): each leg alone is correct under some
+    orientation of the top, the assembly is not."""
+    top = lack.seed_part
+    corners = [k for k, s in enumerate(top.sites) if not s.is_fake]
+    legs = [p for p in range(lack.n_parts) if p != lack.seed]
+    state = AssemblyState.initial(lack)
+    for n, (corner, leg) in enumerate(zip(corners, legs, strict=True)):
+        site = 0 if n < 2 else lack_leg_site(lack, leg, "fake1")
+        state, _ = state.apply(lack, make_action(lack.seed, corner, leg, site))
+    strict = GroundTruth(lack).evaluate(state)
+    assert strict.correct == 2 and not strict.sr_a and not strict.last_step_correct
+    loose = GroundTruth(lack, GroundTruthConfig(symmetry="part")).evaluate(state)
+    assert loose.sr_a and loose.last_step_correct
+    # all four up is a correct (upside-down) table in both modes
+    state = AssemblyState.initial(lack)
+    for corner, leg in zip(corners, legs, strict=True):
+        state, _ = state.apply(
+            lack, make_action(lack.seed, corner, leg, lack_leg_site(lack, leg, "fake1"))
+        )
+    assert GroundTruth(lack).evaluate(state).sr_a
+
+
+def test_stool_leg_on_distractor_needs_one_seat_symmetry():
+    """proc_stool_s1: a leg on the seat's distractor ``conn_site4_fake1`` lies 20 mm (mean)
+    from a leg slot of the round seat turned by one of its symmetries, 157 mm from any slot
+    of the seat as the first leg fixed it: wrong after a correct leg, unless each part may
+    pick its own symmetry."""
+    stool = load_furniture("proc_stool_s1")
+    fake = next(k for k, s in enumerate(stool.seed_part.sites) if s.name.endswith("fake1"))
+    legs = [p for p in range(stool.n_parts) if p != stool.seed]
+    state, _ = AssemblyState.initial(stool).apply(stool, make_action(stool.seed, 0, legs[0], 0))
+    state, _ = state.apply(stool, make_action(stool.seed, fake, legs[1], 0))
+    strict = GroundTruth(stool)
+    assert [v.correct for v in strict.judge(state)] == [True, False]
+    assert strict.judge(state)[1].error > 0.1
+    assert not strict.last_step_correct(state)
+    assert GroundTruth(stool, GroundTruthConfig(symmetry="part")).last_step_correct(state)
+
+
+def test_unknown_symmetry_mode_is_an_error():
+    with pytest.raises(ValueError, match="symmetry must be one of"):
+        GroundTruthConfig(symmetry="whole")
+
+
+@pytest.mark.parametrize("mode", ["assembly", "part"])
+@pytest.mark.parametrize("rule", ["geometric", "label", "real-sites"])
+def test_fast_count_equals_plain_search(mode, rule):
+    """The placement-graph counts (tree sum and state search) equal the reference search
+    that asks GroundTruth at every action."""
+    stool = load_furniture("proc_stool_s1")
+    truth = GroundTruth(stool, GroundTruthConfig(symmetry=mode))
+    counts = {
+        m: count_correct_sequences(stool, truth, rule=rule, method=m).correct
+        for m in ("fast", "states", "plain")
+    }
+    assert len(set(counts.values())) == 1, counts
+    assert counts["plain"] > 0
+
+
+@needs_shared
+@pytest.mark.parametrize(
+    ("name", "strict", "loose", "real", "label"),
+    [("desk_mikael_1064", 64, 148, 14, 8), ("chair_agne_0007", 88, 88, 2, 1)],
+)
+def test_paper_counts_by_rule(name, strict, loose, real, label):
+    """Measured counts (benchmarks/table1_counts.py); fast and plain agree on Mikael."""
+    from assemblerl.furniture.mjcf import load_mjcf
+
+    furniture = load_mjcf(PAPER / f"{name}.xml")
+    truth = GroundTruth(furniture)
+    assert count_correct_sequences(furniture, truth).correct == strict
+    assert count_correct_sequences(furniture, seed_symmetry="part").correct == loose
+    assert count_correct_sequences(furniture, truth, rule="real-sites").correct == real
+    assert count_correct_sequences(furniture, rule="label").correct == label
+    if name == "desk_mikael_1064":
+        assert count_correct_sequences(furniture, truth, method="plain").correct == strict

@@ -77,12 +77,25 @@ def library_show(
     library: LibraryOpt = None,
     sites_per_part: SitesOpt = DEFAULT_SITES_PER_PART,
     count: Annotated[bool, typer.Option(help="Count correct sequences exhaustively.")] = True,
+    seed: Annotated[
+        str | None,
+        typer.Option(
+            help="Seed part (name or index); default: the paper preset's, else the part "
+            "with the largest surface area."
+        ),
+    ] = None,
 ) -> None:
     """Parts, sites per part, seed and combinatorial complexity of one furniture."""
     from assemblerl.complexity import count_correct_sequences, n_sequences
-    from assemblerl.groundtruth import GroundTruth
+    from assemblerl.groundtruth import GroundTruth, GroundTruthConfig
+    from assemblerl.presets import PAPER_PRESETS
 
     furniture = _load(name, library, sites_per_part)
+    preset = PAPER_PRESETS.get(furniture.name)
+    if seed is None and preset is not None:
+        seed = preset.seed_part
+    if seed is not None:
+        furniture = furniture.with_seed(int(seed) if seed.isdigit() else seed)
     truth = GroundTruth(furniture)
     table = Table(title=f"{furniture.name} ({furniture.n_parts} parts)")
     for col in ("#", "part", "real sites", "fake sites", "area m2", "size m", "shape class"):
@@ -107,9 +120,13 @@ def library_show(
     total = n_sequences(furniture.n_parts, furniture.sites_per_part)
     if count:
         result = count_correct_sequences(furniture, truth)
+        loose = count_correct_sequences(
+            furniture, GroundTruth(furniture, GroundTruthConfig(symmetry="part"))
+        )
         console.print(
             f"combinatorial complexity: {result.correct:,} / {total:,} correct sequences "
-            f"(ratio {result.ratio:.3g}, {result.states:,} states searched)"
+            f"(ratio {result.ratio:.3g}); {loose.correct:,} if each part may use its own "
+            "seed symmetry (the paper's counting convention)"
         )
     else:
         console.print(f"all action sequences: {total:,}")

@@ -18,9 +18,19 @@ needed because paired sites of the IKEA XMLs do not coincide exactly in the asse
 (0 to 23 mm apart), so a correct sequence joined by site frames builds a furniture
 slightly off its target; it still rejects a part attached at a wrong site.
 
-Each part is judged on its own (its seed symmetry and its target slot are chosen per
-part, slots are not shared): this is what makes the paper's count for Lack, 9216 correct
-sequences, come out (see the README's Table I section for what that implies).
+Which seed symmetry? ``GroundTruthConfig.symmetry``:
+
+- ``"assembly"`` (default, what SR_con / SR_a use): one symmetry for the whole assembly,
+  the one under which the most attached parts are correct. A Lack with two legs pointing
+  down and two pointing up through the top (joined by the distractor at the legs' other
+  end) is not a table: under either orientation of the top, two legs are wrong.
+- ``"part"``: each part chooses its own symmetry. This is the convention of the paper's
+  hand count for Lack (9216 correct sequences: any leg, any free corner, *either end*
+  independently); it accepts the mixed Lack above, so it is offered for the Table I
+  comparison only.
+
+Target slots are chosen per part in both (identical legs are interchangeable); two parts
+cannot fill one slot: a part lying on an earlier attached part of the same shape is wrong.
 """
 
 from __future__ import annotations
@@ -48,11 +58,21 @@ class GroundTruthConfig:
         equivalent target slot is below this fraction of its diagonal.
     :param cap: per-point distances are truncated at this fraction of the diagonal.
     :param shape: tolerances of shape equivalence and symmetry detection.
+    :param symmetry: ``"assembly"`` (one seed symmetry for all parts) or ``"part"`` (each
+        part its own; the paper's counting convention), see the module docstring.
     """
 
     placement: float = 0.037
     cap: float = 0.25
     shape: ShapeTolerance = field(default_factory=ShapeTolerance)
+    symmetry: str = "assembly"
+
+    def __post_init__(self) -> None:
+        if self.symmetry not in SYMMETRY_MODES:
+            raise ValueError(f"symmetry must be one of {SYMMETRY_MODES}, got {self.symmetry!r}")
+
+
+SYMMETRY_MODES = ("assembly", "part")
 
 
 @dataclass(frozen=True)
@@ -80,7 +100,7 @@ class GroundTruth:
         self.classes = shape_classes(self.clouds, tol.equivalence)
         seed_cloud = self.clouds[furniture.seed]
         self.seed_symmetries = self_symmetries(seed_cloud, tol.symmetry * seed_cloud.diagonal)
-        self._memo: dict[tuple, tuple[float, int]] = {}
+        self._memo: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
         self._targets = furniture.target_poses()
         t_seed_inv = np.linalg.inv(self._targets[furniture.seed])
         # target poses of every part relative to the seed, one set per seed symmetry
@@ -95,62 +115,114 @@ class GroundTruth:
 
     def placement_error(self, part: int, relative_pose: np.ndarray) -> tuple[float, int]:
         """Smallest surface distance of ``part`` at ``relative_pose`` (its pose relative to
-        the seed) to any equivalent target slot under any seed symmetry, and that slot.
+        the seed) to any equivalent target slot under any seed symmetry, and that slot."""
+        errors, slots = self.placement_errors(part, relative_pose)
+        g = int(np.argmin(errors))
+        return float(errors[g]), int(slots[g])
+
+    def placement_errors(
+        self, part: int, relative_pose: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Per seed symmetry g: the smallest surface distance of ``part`` at
+        ``relative_pose`` to an equivalent target slot under g (G,), and that slot (G,).
         Memoised on (part, pose rounded to 1e-6): exhaustive counting asks again and again."""
         key = (part, np.round(relative_pose, 6).tobytes())
         hit = self._memo.get(key)
         if hit is None:
-            hit = self._memo[key] = self._placement_error(part, relative_pose)
+            hit = self._memo[key] = self._placement_errors(part, relative_pose)
         return hit
 
-    def _placement_error(self, part: int, relative_pose: np.ndarray) -> tuple[float, int]:
-        best, slot = np.inf, -1
+    def _placement_errors(
+        self, part: int, relative_pose: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        n_sym = len(self.seed_symmetries)
+        errors, slots = np.full(n_sym, np.inf), np.full(n_sym, -1)
         cloud = self.clouds[part]
         cap = self.config.cap * cloud.diagonal
         for q in self.candidate_slots(part):
-            for rel_targets in self._relative_targets:
+            for g, rel_targets in enumerate(self._relative_targets):
                 err = cloud_distance(cloud, relative_pose, self.clouds[q], rel_targets[q], cap)
-                if err < best:
-                    best, slot = err, q
-        return float(best), slot
+                if err < errors[g]:
+                    errors[g], slots[g] = err, q
+        return errors, slots
+
+    def placement_mask(self, part: int, relative_pose: np.ndarray) -> int:
+        """Bit g set when ``part`` at ``relative_pose`` fills an equivalent target slot under
+        seed symmetry g (in ``"part"`` mode: every bit, if it does under any)."""
+        errors, _ = self.placement_errors(part, relative_pose)
+        ok = errors <= self.tolerance(part)
+        if self.config.symmetry == "part":
+            return self.full_mask if ok.any() else 0
+        return int(sum(1 << g for g in np.flatnonzero(ok)))
+
+    @property
+    def full_mask(self) -> int:
+        return (1 << len(self.seed_symmetries)) - 1
 
     def tolerance(self, part: int) -> float:
         return self.config.placement * self.clouds[part].diagonal
 
-    def judge_part(
-        self, state: AssemblyState, part: int, earlier: list[int] | None = None
-    ) -> PartVerdict:
-        """Verdict on one attached part of ``state``: placed where an equivalent target part
-        lies, and not on top of one of the ``earlier`` attached parts (two parts cannot
-        fill one slot; e.g. a leg joined to an identical leg by the same site coincides
-        with it)."""
-        seed_pose = state.poses[state.seed]
-        relative = np.linalg.solve(seed_pose, state.poses[part])
-        err, slot = self.placement_error(part, relative)
-        correct = err <= self.tolerance(part)
-        for other in earlier or ():
-            if correct and self.classes[other] == self.classes[part]:
-                overlap = cloud_distance(
-                    self.clouds[part],
-                    state.poses[part],
-                    self.clouds[other],
-                    state.poses[other],
-                    self.config.cap * self.clouds[part].diagonal,
-                )
-                correct = overlap > self.tolerance(part)
-        return PartVerdict(part, bool(correct), slot, err)
+    def overlaps(self, state: AssemblyState, part: int, earlier: list[int]) -> bool:
+        """Whether ``part`` lies on one of the ``earlier`` attached parts of the same shape
+        (two parts cannot fill one slot; e.g. a leg joined to an identical leg by the same
+        site coincides with it)."""
+        cap = self.config.cap * self.clouds[part].diagonal
+        for other in earlier:
+            if self.classes[other] != self.classes[part]:
+                continue
+            d = cloud_distance(
+                self.clouds[part], state.poses[part], self.clouds[other], state.poses[other], cap
+            )
+            if d <= self.tolerance(part):
+                return True
+        return False
+
+    def _part_masks(self, state: AssemblyState, order: list[int]) -> list[int]:
+        """Per attached part in ``order``: its placement mask, 0 when it lies on an earlier
+        part of the same shape."""
+        relative = state.relative_poses(self.furniture)
+        masks = []
+        for n, p in enumerate(order):
+            mask = self.placement_mask(p, relative[p])
+            if mask and self.overlaps(state, p, order[:n]):
+                mask = 0
+            masks.append(mask)
+        return masks
+
+    def _best_symmetries(self, masks: list[int]) -> int:
+        """Mask of the seed symmetries under which the most of ``masks`` are correct (all
+        of them when ``masks`` is empty)."""
+        if not masks:
+            return self.full_mask
+        counts = [sum(m >> g & 1 for m in masks) for g in range(len(self.seed_symmetries))]
+        top = max(counts)
+        return int(sum(1 << g for g, c in enumerate(counts) if c == top))
 
     def judge(self, state: AssemblyState) -> list[PartVerdict]:
-        """Verdicts on every attached part except the seed, in attachment order."""
+        """Verdicts on every attached part except the seed, in attachment order, under the
+        seed symmetry that makes the most of them correct (``"assembly"`` mode; the first
+        such symmetry on ties) or each under its own (``"part"`` mode)."""
         order = [c.free for c in state.connections]
-        return [self.judge_part(state, p, order[:n]) for n, p in enumerate(order)]
+        masks = self._part_masks(state, order)
+        relative = state.relative_poses(self.furniture)
+        best = self._best_symmetries(masks)
+        g_best = (best & -best).bit_length() - 1
+        out = []
+        for p, mask in zip(order, masks, strict=True):
+            errors, slots = self.placement_errors(p, relative[p])
+            g = int(np.argmin(errors)) if self.config.symmetry == "part" else g_best
+            out.append(PartVerdict(p, bool(mask >> g & 1), int(slots[g]), float(errors[g])))
+        return out
 
     def last_step_correct(self, state: AssemblyState) -> bool:
-        """Whether the part attached last is correct given the parts attached before it."""
+        """Whether the part attached last is correct given the parts attached before it: it
+        fills a free equivalent slot under one of the seed symmetries that best explain the
+        earlier parts (any symmetry in ``"part"`` mode)."""
         if not state.connections:
             return False
         order = [c.free for c in state.connections]
-        return self.judge_part(state, order[-1], order[:-1]).correct
+        masks = self._part_masks(state, order)
+        return bool(masks[-1] & self._best_symmetries(masks[:-1]))
 
     def label_correct(self, connection: Connection) -> bool:
         parts = self.furniture.parts
@@ -171,17 +243,21 @@ class GroundTruth:
             correct=n_geo,
             label_correct=n_label,
             verdicts=tuple(verdicts),
+            last_step_correct=self.last_step_correct(state),
         )
 
 
 @dataclass(frozen=True)
 class Evaluation:
-    """Success of one assembly. ``sr_con = correct / (N - 1)``, ``sr_a = sr_con == 1``."""
+    """Success of one assembly. ``sr_con = correct / (N - 1)``, ``sr_a = sr_con == 1``.
+    ``last_step_correct``: the last attached part is correct given the earlier ones (what
+    a per-step judge sees; ``verdicts`` judge the whole assembly at once)."""
 
     n_connections: int
     correct: int
     label_correct: int
     verdicts: tuple[PartVerdict, ...] = ()
+    last_step_correct: bool = False
 
     @property
     def sr_con(self) -> float:

@@ -331,8 +331,7 @@ def _step(
     extra: dict[str, Any] = {}
     if info["outcome"] == ATTACHED:
         conn = after.connections[-1]
-        order = [c.free for c in after.connections]
-        verdict = truth.judge_part(after, conn.free, order[:-1])
+        verdict = truth.judge(after)[-1]
         slot = verdict.slot if verdict.slot >= 0 else None
         extra = {
             "correct": bool(info["correct"]),

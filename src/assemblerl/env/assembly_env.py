@@ -316,7 +316,7 @@ class AssemblyEnv(gym.Env):
             score = self.scorer.score(state)
             attached = state.connections[-1].free
             evaluation = self.ground_truth.evaluate(state)
-            correct = evaluation.verdicts[-1].correct
+            correct = evaluation.last_step_correct
             all_correct = evaluation.correct == len(evaluation.verdicts)
         ctx = StepContext(
             outcome=outcome,

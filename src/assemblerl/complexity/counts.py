@@ -1,0 +1,211 @@
+"""Counting correct action sequences: the public entry points (see the package docstring)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from assemblerl.assembly.actions import decode
+from assemblerl.assembly.state import AssemblyState
+from assemblerl.complexity.graph import PlacementGraph
+from assemblerl.complexity.rules import RULES, site_allowed
+from assemblerl.complexity.states import state_count
+from assemblerl.complexity.tree import tree_count
+from assemblerl.furniture.model import Furniture
+from assemblerl.geometry.transforms import invert_pose
+from assemblerl.groundtruth import GroundTruth, GroundTruthConfig
+
+
+def n_sequences(n_parts: int, sites_per_part: int = 6) -> int:
+    """All action sequences (the paper's Eq. 3, with i running 1..N-1)."""
+    total = 1
+    for i in range(1, n_parts):
+        total *= i * (n_parts - i) * sites_per_part * sites_per_part
+    return total
+
+
+@dataclass(frozen=True)
+class Complexity:
+    """Counts of one furniture: correct sequences, all sequences, and how many states the
+    search visited.
+
+    :param assemblies: distinct final assemblies (sets of part poses, rounded) reached by
+        the correct sequences; -1 when not computed (``method="plain"``).
+    :param placements: (part, pose) nodes the fast search built; -1 for ``plain``.
+    """
+
+    name: str
+    n_parts: int
+    correct: int
+    total: int
+    states: int
+    rule: str = "geometric"
+    seed: str = ""
+    assemblies: int = -1
+    placements: int = -1
+    seed_symmetry: str = ""
+
+    @property
+    def ratio(self) -> float:
+        return self.correct / self.total
+
+
+def _state_key(state: AssemblyState, decimals: int = 6) -> tuple:
+    parts = state.assembled_parts
+    rel = np.linalg.solve(state.poses[state.seed], state.poses[parts])
+    return (
+        tuple(parts),
+        np.round(rel, decimals).tobytes(),
+        np.packbits(state.site_used).tobytes(),
+    )
+
+
+def count_correct_sequences(
+    furniture: Furniture,
+    truth: GroundTruth | None = None,
+    rule: str = "geometric",
+    method: str = "fast",
+    interchangeable: bool = True,
+    assemblies: bool = False,
+    seed_symmetry: str = "assembly",
+    progress: int = 0,
+) -> Complexity:
+    """Count every action sequence that assembles ``furniture`` correctly under ``rule``
+    (see the module docstring), from ``furniture.seed``.
+
+    :param truth: ground truth of ``furniture`` (built if omitted with
+        ``GroundTruthConfig(symmetry=seed_symmetry)``; must use the same seed).
+    :param method: ``"fast"`` (placement graph, sum over assembly trees; falls back to
+        ``"states"`` if the overlap test is not symmetric), ``"states"`` (placement graph,
+        depth-first over states) or ``"plain"`` (the reference search). All give the same
+        count.
+    :param interchangeable: use verified interchangeable parts (``fast`` / ``states``).
+    :param seed_symmetry: ``"assembly"`` (one seed symmetry for all parts, what SR_a
+        uses) or ``"part"`` (the paper's counting convention); ignored when ``truth`` is
+        given (its config decides).
+    :param assemblies: also count distinct final assemblies (forces ``states``).
+    :param progress: print search statistics to stderr every this many memo entries.
+    """
+    if rule not in RULES:
+        raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+    if truth is None and rule != "label":
+        truth = GroundTruth(furniture, GroundTruthConfig(symmetry=seed_symmetry))
+    if truth is not None and truth.furniture.seed != furniture.seed:
+        raise ValueError("truth was built for another seed part")
+    mode = truth.config.symmetry if truth is not None else ""
+    if method == "plain":
+        return replace(_count_plain(furniture, truth, rule), seed_symmetry=mode)
+    if method not in ("fast", "states"):
+        raise ValueError(f"method must be 'fast', 'states' or 'plain', got {method!r}")
+    graph = PlacementGraph(furniture, truth, rule, interchangeable=interchangeable)
+    graph.progress = progress
+    nodes, conflicts, groups, root = graph.prepare()
+    symmetric = all(v in conflicts[u] for v in nodes for u in conflicts[v])
+    if method == "fast" and symmetric and not assemblies:
+        correct, states = tree_count(graph, nodes, conflicts, root, groups)
+        n_assemblies = -1
+    else:
+        correct, states, n_assemblies = state_count(
+            graph, nodes, conflicts, root, groups, assemblies
+        )
+    n, s = furniture.n_parts, furniture.sites_per_part
+    return Complexity(
+        furniture.name,
+        n,
+        correct,
+        n_sequences(n, s),
+        states,
+        rule,
+        furniture.seed_part.name,
+        n_assemblies,
+        len(nodes),
+        mode,
+    )
+
+
+def _count_plain(furniture: Furniture, truth: GroundTruth | None, rule: str) -> Complexity:
+    n, s = furniture.n_parts, furniture.sites_per_part
+    allowed = site_allowed(furniture, rule)
+    geometric = rule != "label"
+    site_poses = [[site.pose for site in part.sites] for part in furniture.parts]
+    site_inv = [[np.linalg.inv(p) for p in row] for row in site_poses]
+    memo: dict[tuple, int] = {}
+
+    def placement_ok(state: AssemblyState, action) -> bool:
+        # cheap pre-check on the memoised placement before building the next state
+        fixed, k, free, l = (  # noqa: E741
+            (action.i, action.k, action.j, action.l)
+            if state.in_assembly[action.i]
+            else (action.j, action.l, action.i, action.k)
+        )
+        if not allowed[fixed, k, free, l]:
+            return False
+        if not geometric:
+            return True
+        pose = state.poses[fixed] @ site_poses[fixed][k] @ site_inv[free][l]
+        rel = np.linalg.solve(state.poses[state.seed], pose)
+        err, _ = truth.placement_error(free, rel)
+        return err <= truth.tolerance(free)
+
+    def count(state: AssemblyState) -> int:
+        if state.complete:
+            return 1
+        key = _state_key(state)
+        if key in memo:
+            return memo[key]
+        total = 0
+        for index in np.flatnonzero(state.valid_mask(n, s)):
+            action = decode(int(index), n, s)
+            if not placement_ok(state, action):
+                continue
+            nxt, _ = state.apply(furniture, action)
+            if not geometric or truth.last_step_correct(nxt):
+                total += count(nxt)
+        memo[key] = total
+        return total
+
+    correct = count(AssemblyState.initial(furniture))
+    return Complexity(
+        furniture.name, n, correct, n_sequences(n, s), len(memo), rule, furniture.seed_part.name
+    )
+
+
+@dataclass(frozen=True)
+class SitePair:
+    """A site pair that places part ``free`` correctly when ``fixed`` is at its target pose
+    (relative to the seed at its target): the pieces the correct sequences are made of."""
+
+    fixed: int
+    site_fixed: int
+    free: int
+    site_free: int
+    error: float  # placement error of ``free`` (m)
+    real: bool  # both sites real
+    label: bool  # label-correct
+
+
+def correct_site_pairs(furniture: Furniture, truth: GroundTruth | None = None) -> list[SitePair]:
+    """Every (fixed part and site, free part and site) that puts ``free`` where an
+    equivalent part lies, with ``fixed`` at its target pose: what explains a count. A pair
+    using a distractor site appears here when the distractor sits where a real site (or a
+    symmetric image of one) does, e.g. the paper files' distractors that duplicate a real
+    site's position."""
+    truth = truth or GroundTruth(furniture)
+    targets = furniture.target_poses()
+    seed_inv = invert_pose(targets[furniture.seed])
+    parts = furniture.parts
+    out = []
+    for p in range(furniture.n_parts):
+        for q in range(furniture.n_parts):
+            if q in (p, furniture.seed):
+                continue
+            for k, a in enumerate(parts[p].sites):
+                for m, b in enumerate(parts[q].sites):
+                    pose = targets[p] @ a.pose @ invert_pose(b.pose)
+                    rel = seed_inv @ pose
+                    if truth.placement_mask(q, rel):
+                        err, _ = truth.placement_error(q, rel)
+                        real = not (a.is_fake or b.is_fake)
+                        out.append(SitePair(p, k, q, m, err, real, a.label_matches(b)))
+    return out
