@@ -5,6 +5,7 @@ from __future__ import annotations
 from typer.testing import CliRunner
 
 from assemblerl.cli import app
+from conftest import PAPER, needs_shared
 
 runner = CliRunner()
 
@@ -19,6 +20,15 @@ def test_library_show_default():
     result = runner.invoke(app, ["library", "show"])
     assert result.exit_code == 0, result.output
     assert "576 / 967,458,816" in result.output
+
+
+@needs_shared
+def test_library_show_lack_gives_both_counts_from_the_paper_seed():
+    result = runner.invoke(app, ["library", "show", "table_lack_0825", "--library", str(PAPER)])
+    assert result.exit_code == 0, result.output
+    assert "seed part: 4_part4" in result.output
+    assert "1,152 / 967,458,816" in result.output
+    assert "9,216 if each part may use its own seed symmetry" in result.output
 
 
 def test_unknown_name_exits_2():

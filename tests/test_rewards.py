@@ -10,10 +10,12 @@ from assemblerl.geometry.measures import Measures
 from assemblerl.presets import PAPER_PRESETS, Preset
 from assemblerl.reward import REWARDS, StepContext, make_reward, reward_names
 from assemblerl.reward.scoring import Score
+from conftest import PAPER, needs_shared
 
 
-def score(incompleteness, incorrectness=0, chamfer=0.1, parts=None, points=None):
-    """A Score with given measures; ``parts`` maps part -> point distances."""
+def score(incompleteness, incorrectness=0, chamfer=0.1, parts=None, points=None, target=None):
+    """A Score with given measures; ``parts`` maps part -> point distances; the target
+    cloud is P^t itself unless given."""
     parts = parts or {0: [0.0] * 10}
     labels = np.concatenate([[p] * len(d) for p, d in parts.items()]).astype(np.int16)
     dist = np.concatenate([np.asarray(d, float) for d in parts.values()]).astype(np.float32)
@@ -21,8 +23,10 @@ def score(incompleteness, incorrectness=0, chamfer=0.1, parts=None, points=None)
         points = np.zeros((len(dist), 3), np.float32)
         points[:, 0] = labels
         points[:, 1] = np.arange(len(dist)) * 1e-3
+    points = np.asarray(points, np.float32)
+    target = points.astype(float) if target is None else np.asarray(target, float)
     m = Measures(incompleteness, incorrectness, chamfer, chamfer / 2, len(dist), 100)
-    return Score(m, np.eye(4), dist, labels, 1, np.asarray(points, np.float32))
+    return Score(m, np.eye(4), dist, labels, 1, points, target)
 
 
 def attach(prev: Score, now: Score, **kw) -> StepContext:
@@ -124,20 +128,81 @@ def test_plus_judges_every_part_on_its_own_points():
     # a wrong part dragging the registration: earlier parts end up far
     dragged = score(0.04, 0, parts={0: [0.05] * 500 + [0.0] * 500, 1: [0.001] * 100})
     assert reward.step(attach(prev, dragged, scale=1.0)).reward == -5.0
-    # a part on top of another one: on the target surface, but overlapping
+    # a part on top of an identical one (a leg stacked on a leg): on the target surface,
+    # but the target has one layer there, so the new part explains no new surface
     on_top = score(0.04, 0, parts={0: [0.001] * 100, 1: [0.001] * 100})
     stacked = np.asarray(on_top.points).copy()
     stacked[on_top.labels == 1] = stacked[on_top.labels == 0]
-    assert (
-        reward.step(
-            attach(
-                prev,
-                score(0.04, 0, parts={0: [0.001] * 100, 1: [0.001] * 100}, points=stacked),
-                scale=1.0,
-            )
-        ).reward
-        == -5.0
-    )
+    one_layer = stacked[on_top.labels == 0]
+    parts = {0: [0.001] * 100, 1: [0.001] * 100}
+    duplicate = score(0.04, 0, parts=parts, points=stacked, target=one_layer)
+    assert reward.step(attach(prev, duplicate, scale=1.0)).reward == -5.0
     # no incompleteness test: a step that does not lower it is judged on its parts only
     r = reward.step(attach(prev, score(0.06, 0, parts={0: [0.001] * 10, 1: [0.001] * 10})))
     assert (r.reward, r.terminated) == (5.0, False)
+
+
+def _board_and_bracket(bracket_x: float, with_slot: bool):
+    """A 0.5 x 0.5 m board (part 0, z = 0) and a 4 x 4 cm bracket (part 1) on it at
+    ``bracket_x``: a face touching the board and one 3 cm above. The target holds the
+    board and, if ``with_slot``, the bracket's faces at x = 0.2."""
+    g = np.arange(0.0, 0.5, 0.01)
+    board = np.array([(x, y, 0.0) for x in g for y in g])
+    h = np.arange(0.0, 0.04, 0.004)
+    face = np.array([(x, y) for x in h for y in h])
+
+    def bracket(x0):
+        low = np.column_stack([face[:, 0] + x0, face[:, 1] + 0.2, np.full(len(face), 0.002)])
+        high = np.column_stack([face[:, 0] + x0, face[:, 1] + 0.2, np.full(len(face), 0.03)])
+        return np.vstack([low, high])
+
+    points = np.vstack([board, bracket(bracket_x)])
+    target = np.vstack([board, bracket(0.2)]) if with_slot else board
+    parts = {0: [0.001] * len(board), 1: [0.001] * (2 * len(face))}
+    return score(0.04, 0, parts=parts, points=points, target=target)
+
+
+def test_plus_accepts_a_bracket_on_a_board_but_not_a_part_in_no_slot():
+    reward = make_reward("assemblerl-plus")
+    prev = score(0.05)
+    # half the bracket's points overlap the board (within 1.25 cm), yet its slot in the
+    # target is new surface only it explains (scale 1 m: cover radius 1.5 cm)
+    clamped = _board_and_bracket(0.2, with_slot=True)
+    check = plus_check(clamped, 1, 1.0)
+    assert check.overlap_share == 0.5 and check.gain_share > 0.25
+    assert reward.step(attach(prev, clamped, scale=1.0)).reward == 5.0
+    # the same bracket where the target has the board only: nothing new is explained
+    misplaced = _board_and_bracket(0.2, with_slot=False)
+    assert plus_check(misplaced, 1, 1.0).gain_share < 0.1
+    assert reward.step(attach(prev, misplaced, scale=1.0)).reward == -5.0
+
+
+def test_plus_rejects_a_leg_through_the_top():
+    """A leg joined through the table top: a quarter of its points above the top are far
+    from P^T (the reward hack of an earlier version of the reward)."""
+    reward = make_reward("assemblerl-plus")
+    prev = score(0.05)
+    through = score(0.04, 0, parts={0: [0.001] * 900, 1: [0.001] * 75 + [0.1] * 25})
+    assert reward.step(attach(prev, through, scale=1.0)).reward == -5.0
+
+
+def plus_check(s, part, scale):
+    from assemblerl.reward.plus import PlusConfig, check_part
+
+    return check_part(s, part, scale, PlusConfig())
+
+
+@needs_shared
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["mikael", "swivel"])
+def test_plus_meets_the_audit_goal(name):
+    """Audit (benchmarks/reward_audit.py, robust registration): >= 95% of the correct
+    steps rewarded and >= 95% of the wrong ones rejected. Mikael missed it through the
+    registration (correct steps in a wrong minimum), Swivel through parts lying flat
+    on the target where another part is (overlap without new surface)."""
+    from assemblerl.audit import audit_furniture, summarize
+
+    steps = audit_furniture(name, ["assemblerl-plus"], "robust", PAPER)
+    (summary,) = summarize(name, "robust", steps)
+    assert summary.accepted_share >= 0.95, summary
+    assert summary.rejected_share >= 0.95, summary

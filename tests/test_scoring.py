@@ -159,3 +159,23 @@ def test_decisions_helper() -> None:
     a, b = scorer.score(states[0]), scorer.score(states[-1])
     assert decisions(a, b, 10**6) == (True, True)
     assert decisions(b, b, -1) == (False, False)
+
+
+@needs_shared
+@pytest.mark.slow
+def test_robust_anchors_cover_every_place_the_seed_fits() -> None:
+    """Liden's seed (a side panel) fits equally well where the identical middle panel
+    is: the seed's best global poses were all there, so a correct assembly was
+    registered with whole parts far off. The distinct anchors reach its right place."""
+    from assemblerl.env.assembly_env import AssemblyEnv
+    from conftest import PAPER
+
+    env = AssemblyEnv("shelf_liden_0922", library=PAPER, registration="robust")
+    env.reset(seed=0)
+    (order,) = correct_sequences(env.ground_truth, env.state, np.random.default_rng(0), 1)
+    for action in order:
+        env.step(action)
+        score = env.scorer.score(env.state)
+        for part in env.state.assembled_parts:
+            far = np.mean(score.part_distances(part) > 0.03 * env.scorer.scale)
+            assert far < 0.05, (len(env.state.connections), part, far)

@@ -125,7 +125,7 @@ def library_show(
         )
         console.print(
             f"combinatorial complexity: {result.correct:,} / {total:,} correct sequences "
-            f"(ratio {result.ratio:.3g}); {loose.correct:,} if each part may use its own "
+            f"(ratio {result.ratio:.3g})\n  {loose.correct:,} if each part may use its own "
             "seed symmetry (the paper's counting convention)"
         )
     else:

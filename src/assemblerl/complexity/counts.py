@@ -103,7 +103,10 @@ def count_correct_sequences(
     nodes, conflicts, groups, root = graph.prepare()
     symmetric = all(v in conflicts[u] for v in nodes for u in conflicts[v])
     if method == "fast" and symmetric and not assemblies:
-        correct, states = tree_count(graph, nodes, conflicts, root, groups)
+        if mode == "assembly" and graph.full > 1:
+            correct, states = _union_over_symmetries(graph, nodes, conflicts, root, groups)
+        else:
+            correct, states = tree_count(graph, nodes, conflicts, root, groups)
         n_assemblies = -1
     else:
         correct, states, n_assemblies = state_count(
@@ -122,6 +125,34 @@ def count_correct_sequences(
         len(nodes),
         mode,
     )
+
+
+def _union_over_symmetries(
+    graph: PlacementGraph,
+    nodes: list[int],
+    conflicts: dict[int, set[int]],
+    root: int,
+    groups: list[list[int]],
+) -> tuple[int, int]:
+    """The ``"assembly"`` count by inclusion-exclusion over the seed symmetries.
+
+    A sequence is correct when one symmetry g makes all its parts correct (then every
+    prefix is correct too), so the count is ``|union_g A_g|`` with ``A_g`` the sequences
+    whose every node is correct under g: the sum over non-empty sets T of symmetries of
+    ``(-1)^(|T|+1)`` times the count on the nodes correct under every g in T. Each term is
+    a count without symmetry bookkeeping on a smaller graph, much faster than carrying
+    the set of consistent symmetries through the search (Liden: minutes instead of over
+    an hour); equal to it (tested)."""
+    total, states = 0, 0
+    needed = graph.n - 1
+    for subset in range(1, graph.full + 1):
+        mask = {v: int(graph.node_mask[v] & subset == subset) for v in nodes}
+        if len({graph.node_part[v] for v in nodes if mask[v] and v != root}) < needed:
+            continue  # some part has no placement correct under all of them
+        count, searched = tree_count(graph, nodes, conflicts, root, groups, mask)
+        total += count if subset.bit_count() % 2 else -count
+        states += searched
+    return total, states
 
 
 def _count_plain(furniture: Furniture, truth: GroundTruth | None, rule: str) -> Complexity:

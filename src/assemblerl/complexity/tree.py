@@ -14,6 +14,7 @@ def tree_count(  # noqa: C901 (one recursive kernel; its closures share the tabl
     conflicts: dict[int, set[int]],
     root: int,
     groups: list[list[int]],
+    node_mask: dict[int, int] | None = None,
 ) -> tuple[int, int]:
     """Correct sequences as a sum over assembly trees (used when the overlap test is
     symmetric on every pair, so it constrains the set of placed nodes, not their order).
@@ -50,12 +51,17 @@ def tree_count(  # noqa: C901 (one recursive kernel; its closures share the tabl
     cnodes = sorted({canon(v) for v in nodes})
     kids = {
         c: sorted(
-            {(k, mm, canon(child)) for k, _, mm, child in graph.children[c] or () if child in known}
+            {
+                (k, mm, canon(child))
+                for k, _, mm, child in graph.children[c] or ()
+                if child in known and (node_mask is None or node_mask[child])
+            }
         )
         for c in cnodes
     }
     cconf = {c: {canon(u) for u in conflicts[c]} for c in cnodes}
-    nmask = graph.node_mask  # seed symmetries under which the node is correct
+    # seed symmetries under which each node is correct (a node with none is left out)
+    nmask = graph.node_mask if node_mask is None else node_mask
 
     def coexist(x: int, y: int) -> bool:
         gx, gy = group_of[node_part[x]], group_of[node_part[y]]

@@ -335,3 +335,37 @@ def multi_start(
     )
     ranked = np.argsort(scores, kind="stable")
     return poses[ranked], scores[ranked]
+
+
+def distinct_poses(
+    poses: np.ndarray,
+    scores: np.ndarray,
+    count: int,
+    min_shift: float,
+    min_degrees: float,
+    max_ratio: float,
+) -> np.ndarray:
+    """Up to ``count`` of ``poses`` (S, 4, 4), ranked by ``scores`` (S,) (smaller is
+    better), each at least ``min_shift`` metres or ``min_degrees`` away from every one
+    kept before it and scoring at most ``max_ratio`` times the best one.
+
+    A source that fits the target in several places (a side panel that also fits where
+    an identical panel is, a square top turned by 90 degrees) gets several equally good
+    poses; the best few of a search tend to be near-copies of one of them. These are
+    one per place and turn, so a registration started from all of them reaches each.
+    """
+    ranked = np.argsort(scores, kind="stable")
+    limit = scores[ranked[0]] * max_ratio
+    cos_min = np.cos(np.deg2rad(min_degrees))
+    kept: list[int] = []
+    for i in ranked:
+        if scores[i] > limit or len(kept) == count:
+            break
+        for j in kept:
+            shift = np.linalg.norm(poses[i, :3, 3] - poses[j, :3, 3])
+            cos = (np.trace(poses[i, :3, :3].T @ poses[j, :3, :3]) - 1.0) / 2.0
+            if shift < min_shift and cos > cos_min:
+                break
+        else:
+            kept.append(int(i))
+    return poses[kept]

@@ -16,6 +16,11 @@ at every step. The audit shows three ways this fails:
   target surface: only the incompleteness notices, by a margin smaller than the noise
   of resampling.
 
+An overlap test (share of the new part's points close to other parts) catches exact
+duplicates, but a part lying flat on another part's face where the target has that
+face only (a leg on a table top, a backrest on a seat) overlaps it by just 35-50%, as
+much as a correct part touching its neighbours along a face does.
+
 So every attached part is judged on its own points, with tolerances relative to the
 furniture's size (diagonal ``D`` of the target's bounding box):
 
@@ -23,8 +28,13 @@ furniture's size (diagonal ``D`` of the target's bounding box):
    ``tolerance * D``, and at most ``max_far`` of them are farther than ``far * D``;
 2. *registration*: no earlier part has more than ``max_far_earlier`` of its points
    farther than ``far * D`` (a wrong part that drags the registration shows here);
-3. *no overlap*: at most ``max_overlap`` of the new part's points lie within
-   ``overlap * D`` of another part's points.
+3. *new surface*: of the target points within ``cover * D`` of the new part, the share
+   that no other part comes within ``cover * D`` of (the target surface only the new
+   part explains) is at least ``min_gain``; a part whose points overlap others (more
+   than ``max_overlap`` of them within ``overlap * D`` of another part's points) must
+   explain at least ``min_gain_overlapping``. A duplicate explains nothing new (the
+   target has one layer where the assembly has two), a part lying on another one
+   little; a correct part touching its neighbours explains its free faces.
 
 A step passing all three is rewarded +5, else -5; there is no incompleteness test and
 no early termination on valid actions. One set of constants serves every furniture
@@ -64,8 +74,21 @@ class PlusConfig:
     """Largest share of far points of any earlier part."""
     overlap: float = 0.0125
     """A point of the new part this close to another part's point overlaps it."""
-    max_overlap: float = 0.6
-    """Largest share of overlapping points of the new part."""
+    max_overlap: float = 0.4
+    """Largest share of overlapping points of the new part that needs no more than
+    ``min_gain`` of new surface (parts that touch others along an edge or a face)."""
+    cover: float = 0.015
+    """A target point this close to a point of P^t is explained by that point's part
+    (about twice the median distance of a correctly placed part's points to P^T, the
+    sampling noise of two 5000-10000 point clouds)."""
+    min_gain: float = 0.1
+    """Smallest share of new surface of any new part (rejects a part lying exactly on
+    another, which explains ~0-5%)."""
+    min_gain_overlapping: float = 0.25
+    """Smallest share of new surface of an overlapping new part (in the audit, wrong
+    parts lying on another part explain 0-20%, correct parts touching others along a
+    face 30-40%). Liden's small brackets, whose correct placements overlap the boards
+    they clamp by 85-97%, explain only 2-18% at this resolution and stay rejected."""
     correct: float = 5.0
     wrong: float = -5.0
     invalid: InvalidConfig = field(default_factory=InvalidConfig)
@@ -73,19 +96,22 @@ class PlusConfig:
 
 @dataclass(frozen=True)
 class PartCheck:
-    """The three checks of one step (fractions; ``median`` in metres)."""
+    """The measures of the three checks of one step (fractions; ``median`` in metres)."""
 
     median: float
     far_share: float
     worst_earlier_far_share: float
     overlap_share: float
+    gain_share: float
+    """Share of the target points near the new part that only it explains (1 when
+    no target point is near, or the score carries no target)."""
 
 
 def check_part(score: Score, part: int, scale: float, config: PlusConfig) -> PartCheck:
     """Measure ``part`` of ``score`` for the three checks (see the module docstring)."""
     dist = score.part_distances(part)
     if len(dist) == 0:  # too small to get a point: nothing to judge it by
-        return PartCheck(0.0, 0.0, 0.0, 0.0)
+        return PartCheck(0.0, 0.0, 0.0, 0.0, 1.0)
     far = config.far * scale
     earlier = [
         float(np.mean(score.part_distances(int(q)) > far))
@@ -94,21 +120,42 @@ def check_part(score: Score, part: int, scale: float, config: PlusConfig) -> Par
     ]
     mine = score.labels == part
     others = score.points[~mine]
-    overlap = 0.0
+    overlap, gain = 0.0, 1.0
     if len(others):
-        near = cKDTree(others).query(score.points[mine], k=1, workers=1)[0]
+        others_tree = cKDTree(others)
+        near = others_tree.query(score.points[mine], k=1, workers=1)[0]
         overlap = float(np.mean(near < config.overlap * scale))
+        if score.target is not None:
+            gain = _gain(score.points[mine], others_tree, score.target, config.cover * scale)
     return PartCheck(
         median=float(np.median(dist)),
         far_share=float(np.mean(dist > far)),
         worst_earlier_far_share=max(earlier, default=0.0),
         overlap_share=overlap,
+        gain_share=gain,
     )
+
+
+def _gain(part: np.ndarray, others: cKDTree, target: np.ndarray, radius: float) -> float:
+    """Share of the target points within ``radius`` of ``part`` (k, 3) that are farther
+    than ``radius`` from every point of ``others`` (1 when none is near ``part``)."""
+    box = np.all(
+        (target >= part.min(axis=0) - radius) & (target <= part.max(axis=0) + radius), axis=1
+    )
+    candidates = target[box]
+    if len(candidates) == 0:
+        return 1.0
+    to_part = cKDTree(part).query(candidates, k=1, workers=1, distance_upper_bound=radius)[0]
+    covered = candidates[to_part < radius]
+    if len(covered) == 0:
+        return 1.0
+    to_others = others.query(covered, k=1, workers=1, distance_upper_bound=radius)[0]
+    return float(np.mean(to_others >= radius))
 
 
 @register_reward
 class AssembleRLPlusReward(Reward):
-    """Per-part, scale-relative placement, registration and overlap checks."""
+    """Per-part, scale-relative placement, registration and new-surface checks."""
 
     name = "assemblerl-plus"
     Config = PlusConfig
@@ -121,7 +168,8 @@ class AssembleRLPlusReward(Reward):
             c.median <= cfg.tolerance * ctx.scale
             and c.far_share <= cfg.max_far
             and c.worst_earlier_far_share <= cfg.max_far_earlier
-            and c.overlap_share <= cfg.max_overlap
+            and c.gain_share >= cfg.min_gain
+            and (c.overlap_share <= cfg.max_overlap or c.gain_share >= cfg.min_gain_overlapping)
         )
         value = cfg.correct if ok else cfg.wrong
         return RewardResult(value, False, {"reward_part_checks": value})

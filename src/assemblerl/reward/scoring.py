@@ -15,12 +15,14 @@ Three registration modes:
 * ``"robust"`` (default): independent of the initial pose. The cloud is sampled in the
   seed's frame, so the score depends on the set of connections only. The global
   multi-start search (:func:`~assemblerl.geometry.registration.multi_start`) runs once,
-  on the seed alone, and its ``n_anchor`` best poses start every later registration
-  (:func:`~assemblerl.geometry.registration.refine_starts`: voxel-lookup ICP of a
-  subsample from each, the best by exact subsample score refined at full resolution).
-  The seed is in every partial assembly, so the best fit of a partial assembly lies
-  near a good fit of its seed; the starts cover the seed's symmetric fits (a table top
-  turned over).
+  on the seed alone, and up to ``n_anchor`` of its good poses, distinct in place or
+  turn (:func:`~assemblerl.geometry.multistart.distinct_poses`), start every later
+  registration (:func:`~assemblerl.geometry.registration.refine_starts`: voxel-lookup
+  ICP of a subsample from each, the best by exact subsample score refined at full
+  resolution). The seed is in every partial assembly, so the best fit of a partial
+  assembly lies near a good fit of its seed; the starts cover every place the seed
+  fits: its symmetric fits (a table top turned over) and the places of identical
+  parts (a side panel fits where the middle panel is).
 * ``"global"``: the full multi-start search
   (:func:`~assemblerl.geometry.registration.robust_register`) for every state: the
   reference ``robust`` approximates, several times slower.
@@ -57,6 +59,7 @@ import numpy as np
 from assemblerl.assembly.state import AssemblyState
 from assemblerl.furniture.model import Furniture
 from assemblerl.geometry.measures import Measures, build_tree, compute_measures
+from assemblerl.geometry.multistart import distinct_poses
 from assemblerl.geometry.registration import (
     FastICPConfig,
     ICPConfig,
@@ -92,9 +95,25 @@ class ScorerConfig:
     """ICP of ``official`` mode and of the final refinement of ``robust`` mode."""
     search: MultiStartConfig = field(default_factory=MultiStartConfig)
     """Multi-start search of ``robust`` and ``global`` modes."""
-    n_anchor: int = 4
-    """``robust`` mode: best poses of the seed's global search that start every
-    registration."""
+    n_anchor: int = 8
+    """``robust`` mode: at most this many distinct poses of the seed's global search
+    start every registration (see :attr:`anchor_search`)."""
+    anchor_search: MultiStartConfig = field(
+        default_factory=lambda: MultiStartConfig(per_rotation=6, n_coarse=60)
+    )
+    """``robust`` mode: the seed's global search (run once). Wider than :attr:`search`
+    because its poses must cover every place and turn the seed fits, not only the best
+    one: Liden's side panel fits where the identical middle panel is, and its 10 best
+    poses of the default search were all there, so the correct assembly was never
+    reached (whole assembly off)."""
+    anchor_shift: float = 0.05
+    """``robust`` mode: anchors closer than this (fraction of the target's bounding-box
+    diagonal) and ``anchor_degrees`` are one anchor (the better one is kept)."""
+    anchor_degrees: float = 20.0
+    """See :attr:`anchor_shift`."""
+    anchor_ratio: float = 2.0
+    """``robust`` mode: anchors score at most this times the best one (RMS distance of
+    the seed's subsample to P^T): a poor fit of the seed alone is no place it fits."""
     fast: FastICPConfig | None = field(default_factory=FastICPConfig)
     """Coarse-to-fine refinement (:func:`~assemblerl.geometry.registration.fast_icp`)
     of ``official`` and ``robust`` modes; None scores with the exact full-resolution
@@ -109,6 +128,8 @@ class ScorerConfig:
             )
         if self.n_points < 10 or self.d_th <= 0.0 or self.cache_size < 0 or self.n_anchor < 1:
             raise ValueError(f"invalid scorer settings: {self}")
+        if self.anchor_shift < 0.0 or self.anchor_degrees < 0.0 or self.anchor_ratio < 1.0:
+            raise ValueError(f"invalid anchor settings: {self}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -129,6 +150,9 @@ class Score:
         ICP iterations of the (final) registration.
     points : (n, 3) float32 or None
         The registered P^t (rewards that judge parts by their points use it).
+    target : (m, 3) float or None
+        P^T (the scorer's own array, shared by all its scores; rewards that compare
+        P^t with the target surface use it).
     """
 
     measures: Measures
@@ -137,9 +161,10 @@ class Score:
     labels: np.ndarray
     n_iterations: int
     points: np.ndarray | None = None
+    target: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        for name in ("transformation", "distances", "labels", "points"):
+        for name in ("transformation", "distances", "labels", "points", "target"):
             if getattr(self, name) is not None:
                 getattr(self, name).setflags(write=False)
 
@@ -201,14 +226,23 @@ class CloudScorer:
         return self._index
 
     def anchors(self, state: AssemblyState) -> np.ndarray:
-        """(n_anchor, 4, 4) best global poses of the seed alone, in its frame (computed once)."""
+        """(<= n_anchor, 4, 4) distinct good global poses of the seed alone, in its frame,
+        best first (computed once)."""
         if self._anchors is None:
             seed_only = AssemblyState.initial(self.furniture, state.poses)
             source, _ = self.sample_partial(seed_only)
-            poses, _ = multi_start(
-                source, self.target_tree, self.target, self.config.search, self.index
+            cfg = self.config
+            poses, scores = multi_start(
+                source, self.target_tree, self.target, cfg.anchor_search, self.index
             )
-            self._anchors = poses[: self.config.n_anchor]
+            self._anchors = distinct_poses(
+                poses,
+                scores,
+                cfg.n_anchor,
+                cfg.anchor_shift * self.scale,
+                cfg.anchor_degrees,
+                cfg.anchor_ratio,
+            )
         return self._anchors
 
     def _key(self, state: AssemblyState) -> object:
@@ -287,4 +321,5 @@ class CloudScorer:
             labels=labels.astype(np.int16),
             n_iterations=result.n_iterations,
             points=moved.astype(np.float32),
+            target=self.target,
         )
