@@ -17,7 +17,10 @@ counts of correct action sequences from the paper's seed part (its preset), see
 - ``pairs``: site pairs that place a part correctly next to its neighbour at its target
   pose (real-real + with a distractor); ``--explain`` lists the distractor ones.
 
-``--no-assemblies`` skips the distinct-assembly count (a state search: minutes on Liden).
+``--no-assemblies`` skips the distinct-assembly count (a state search: minutes on Liden);
+``--seed-rule area`` counts from the largest part instead of the preset's seed (Liden's
+row in the README: ``--seed-rule area --no-assemblies shelf_liden_0922``; from its preset
+seed ``9_part9`` the search does not finish in half an hour).
 """
 
 from __future__ import annotations
@@ -51,6 +54,12 @@ def main() -> None:
     parser.add_argument("--library", default="../shared/furniture/assemblerl")
     parser.add_argument("--explain", action="store_true", help="list distractor pairs")
     parser.add_argument("--no-assemblies", action="store_true")
+    parser.add_argument(
+        "--seed-rule",
+        choices=["preset", "area"],
+        default="preset",
+        help="seed part: the paper preset's (default) or the largest by surface area",
+    )
     args = parser.parse_args()
     print(
         "| furniture | parts | paper correct / all | ours: assembly | part | real sites "
@@ -60,7 +69,7 @@ def main() -> None:
     for name in args.names:
         furniture = load_furniture(name, args.library)
         preset = PAPER_PRESETS.get(furniture.name)
-        if preset is not None and preset.seed_part is not None:
+        if args.seed_rule == "preset" and preset is not None and preset.seed_part is not None:
             furniture = furniture.with_seed(preset.seed_part)  # the paper's seed part
         start = time.perf_counter()
         strict = GroundTruth(furniture, GroundTruthConfig(symmetry="assembly"))
