@@ -6,6 +6,8 @@ from __future__ import annotations
 import itertools
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -343,6 +345,17 @@ class PlacementGraph:
         """Print search statistics to stderr (when ``progress`` is set)."""
         elapsed = time.perf_counter() - self._start
         print(f"[{self.furniture.name}] {message}, {elapsed:.0f} s", file=sys.stderr, flush=True)
+
+
+@contextmanager
+def deep_recursion(n_parts: int) -> Iterator[None]:
+    """Room for the counts' recursion (one frame per attached part, a few per frame)."""
+    limit = sys.getrecursionlimit()
+    sys.setrecursionlimit(max(limit, 10 * n_parts + 100))
+    try:
+        yield
+    finally:
+        sys.setrecursionlimit(limit)
 
 
 def _mean_within(points: np.ndarray, cloud: PartCloud, cap: float, tol: float) -> bool:

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import math
-import sys
 from collections import Counter
 
-from assemblerl.complexity.graph import PlacementGraph
+from assemblerl.complexity.graph import PlacementGraph, deep_recursion
 
 
 def state_count(  # noqa: C901 (one recursive kernel; its closures share the memo)
@@ -109,13 +108,9 @@ def state_count(  # noqa: C901 (one recursive kernel; its closures share the mem
             graph.report(f"{len(memo):,} states, {len(nodes):,} nodes")
         return total
 
-    limit = sys.getrecursionlimit()
-    sys.setrecursionlimit(max(limit, 10 * n + 100))
-    try:
+    with deep_recursion(n):
         all_parts = (1 << n) - 1
         correct = count(1, all_parts & ~(1 << seed), 1 << root, graph.full)
-    finally:
-        sys.setrecursionlimit(limit)
     n_assemblies = 0 if keep_dead else -1
     for final in finals if keep_dead else ():
         labelled = 1

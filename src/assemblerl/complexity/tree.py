@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import math
-import sys
 
-from assemblerl.complexity.graph import PlacementGraph
+from assemblerl.complexity.graph import PlacementGraph, deep_recursion
 
 
 def tree_count(  # noqa: C901 (one recursive kernel; its closures share the tables)
@@ -173,12 +172,8 @@ def tree_count(  # noqa: C901 (one recursive kernel; its closures share the tabl
             graph.report(f"{len(memo):,} subtrees, last {len(table):,} entries")
         return table
 
-    limit = sys.getrecursionlimit()
-    sys.setrecursionlimit(max(limit, 10 * n + 100))
-    try:
+    with deep_recursion(n):
         table = subtree(canon(root), -1, n)
-    finally:
-        sys.setrecursionlimit(limit)
     labelled = math.prod(math.factorial(len(g)) for g in groups)
     correct = sum(x for (vec, *_), x in table.items() if vec == full) * labelled
     return correct, sum(len(t) for t in memo.values())
