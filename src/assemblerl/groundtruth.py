@@ -177,10 +177,11 @@ class GroundTruth:
                 return True
         return False
 
-    def _part_masks(self, state: AssemblyState, order: list[int]) -> list[int]:
-        """Per attached part in ``order``: its placement mask, 0 when it lies on an earlier
-        part of the same shape."""
-        relative = state.relative_poses(self.furniture)
+    def _part_masks(
+        self, state: AssemblyState, order: list[int], relative: np.ndarray
+    ) -> list[int]:
+        """Per attached part in ``order`` (poses ``relative`` to the seed): its placement
+        mask, 0 when it lies on an earlier part of the same shape."""
         masks = []
         for n, p in enumerate(order):
             mask = self.placement_mask(p, relative[p])
@@ -203,8 +204,12 @@ class GroundTruth:
         seed symmetry that makes the most of them correct (``"assembly"`` mode; the first
         such symmetry on ties) or each under its own (``"part"`` mode)."""
         order = [c.free for c in state.connections]
-        masks = self._part_masks(state, order)
         relative = state.relative_poses(self.furniture)
+        return self._verdicts(order, self._part_masks(state, order, relative), relative)
+
+    def _verdicts(
+        self, order: list[int], masks: list[int], relative: np.ndarray
+    ) -> list[PartVerdict]:
         best = self._best_symmetries(masks)
         g_best = (best & -best).bit_length() - 1
         out = []
@@ -218,11 +223,12 @@ class GroundTruth:
         """Whether the part attached last is correct given the parts attached before it: it
         fills a free equivalent slot under one of the seed symmetries that best explain the
         earlier parts (any symmetry in ``"part"`` mode)."""
-        if not state.connections:
-            return False
         order = [c.free for c in state.connections]
-        masks = self._part_masks(state, order)
-        return bool(masks[-1] & self._best_symmetries(masks[:-1]))
+        masks = self._part_masks(state, order, state.relative_poses(self.furniture))
+        return self._last_correct(masks)
+
+    def _last_correct(self, masks: list[int]) -> bool:
+        return bool(masks) and bool(masks[-1] & self._best_symmetries(masks[:-1]))
 
     def label_correct(self, connection: Connection) -> bool:
         parts = self.furniture.parts
@@ -234,7 +240,11 @@ class GroundTruth:
 
     def evaluate(self, state: AssemblyState) -> Evaluation:
         """SR_con and SR_a of ``state`` by geometry, and the same by labels beside it."""
-        verdicts = self.judge(state)
+        # one pass over the parts serves both the verdicts and the last step's judgement
+        order = [c.free for c in state.connections]
+        relative = state.relative_poses(self.furniture)
+        masks = self._part_masks(state, order, relative)
+        verdicts = self._verdicts(order, masks, relative)
         n_needed = self.furniture.n_parts - 1
         n_geo = sum(v.correct for v in verdicts)
         n_label = sum(self.label_correct(c) for c in state.connections)
@@ -243,7 +253,7 @@ class GroundTruth:
             correct=n_geo,
             label_correct=n_label,
             verdicts=tuple(verdicts),
-            last_step_correct=self.last_step_correct(state),
+            last_step_correct=self._last_correct(masks),
         )
 
 

@@ -85,8 +85,8 @@ class PlacementGraph:
         clouds = truth.clouds
         self.box_lo = [c.reference.min(axis=0) for c in clouds]
         self.box_hi = [c.reference.max(axis=0) for c in clouds]
-        t_seed_inv = np.linalg.inv(self.furniture.target_poses()[self.furniture.seed])
         targets = self.furniture.target_poses()
+        t_seed_inv = np.linalg.inv(self.seed_world)
         self.candidates: list[tuple[list[int], np.ndarray, np.ndarray, np.ndarray]] = []
         self.candidate_sym: list[list[int]] = []
         for part in range(self.n):
@@ -291,8 +291,6 @@ class PlacementGraph:
                 return False
         return True
 
-    # ---- the count over assembly trees --------------------------------------------------
-
     # ---- everything the counts need ----------------------------------------------------
 
     def prepare(self) -> tuple[list[int], dict[int, set[int]], list[list[int]], int]:
@@ -337,7 +335,6 @@ class PlacementGraph:
                     groups.extend([p] for p in g)
                     continue
             groups.append(g)
-        self.groups = groups
         root = self.node_index[(seed, self._pose(self.seed_world))]
         return nodes, conflicts, groups, root
 

@@ -38,7 +38,6 @@ def state_count(  # noqa: C901 (one recursive kernel; its closures share the mem
     }
     conflict_mask = {v: sum(1 << u for u in conflicts[v]) for v in nodes}
     kids = {v: graph.children[v] or [] for v in nodes}
-    root = nodes[0] if node_part[nodes[0]] == seed else graph.node_index[(seed, graph.node_key[0])]
 
     keep_dead = assemblies
     placed = [-1] * n
