@@ -55,6 +55,9 @@ def main() -> None:
     parser.add_argument("--explain", action="store_true", help="list distractor pairs")
     parser.add_argument("--no-assemblies", action="store_true")
     parser.add_argument(
+        "--progress", type=int, default=0, help="print search statistics every N entries"
+    )
+    parser.add_argument(
         "--seed-rule",
         choices=["preset", "area"],
         default="preset",
@@ -74,7 +77,7 @@ def main() -> None:
         start = time.perf_counter()
         strict = GroundTruth(furniture, GroundTruthConfig(symmetry="assembly"))
         loose = GroundTruth(furniture, GroundTruthConfig(symmetry="part"))
-        main_count = count_correct_sequences(furniture, strict)
+        main_count = count_correct_sequences(furniture, strict, progress=args.progress)
         part = count_correct_sequences(furniture, loose)
         real = count_correct_sequences(furniture, strict, rule="real-sites")
         label = count_correct_sequences(furniture, rule="label")
