@@ -87,6 +87,26 @@ def test_leg_stacked_on_identical_leg_is_wrong(lack):
     assert verdicts[0].correct and not verdicts[1].correct
 
 
+def test_leg_slid_along_its_axis_is_wrong():
+    """A leg of the procedural table s1 joined to the side of another leg lands in the same
+    corner, 18 cm up its axis: its mean surface distance to the slot (25 mm) is within the
+    tolerance (26 mm), its centroid 18 cm off is not."""
+    table = load_furniture("proc_table_s1")
+    truth = GroundTruth(table)
+    state = AssemblyState.initial(table)
+    for action in [(0, 1, 1, 1), (0, 2, 4, 1), (0, 0, 3, 1)]:
+        state, _ = state.apply(table, make_action(*action))
+    assert truth.evaluate(state).sr_a is False  # three of four legs: not complete
+    assert truth.evaluate(state).correct == 3
+    state, _ = state.apply(table, make_action(1, 0, 2, 3))
+    evaluation = truth.evaluate(state)
+    assert not evaluation.last_step_correct and evaluation.correct == 3
+    verdict = evaluation.verdicts[-1]
+    assert verdict.error > truth.tolerance(2)
+    relaxed = GroundTruth(table, GroundTruthConfig(centre=np.inf))  # mean distance only
+    assert relaxed.evaluate(state).last_step_correct
+
+
 def test_lack_neighbouring_corner_is_correct_by_geometry(lack):
     """Leg 0 at the corner meant for leg 1: labels agree, geometry too (identical legs)."""
     truth = GroundTruth(lack)
@@ -195,7 +215,7 @@ def test_fast_count_equals_plain_search(mode, rule):
 @needs_shared
 @pytest.mark.parametrize(
     ("name", "strict", "loose", "real", "label"),
-    [("desk_mikael_1064", 64, 148, 14, 8), ("chair_agne_0007", 88, 88, 2, 1)],
+    [("desk_mikael_1064", 52, 116, 14, 8), ("chair_agne_0007", 88, 88, 2, 1)],
 )
 def test_paper_counts_by_rule(name, strict, loose, real, label):
     """Measured counts (benchmarks/table1_counts.py); fast and plain agree on Mikael."""

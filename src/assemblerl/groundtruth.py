@@ -12,8 +12,14 @@ The learner never sees any of this. Two notions:
   symmetries give equally valid targets (a table top turned over is the same table top).
 
 Placements are compared with the symmetric mean surface distance of
-:func:`assemblerl.furniture.shape.cloud_distance`, accepted below
-``GroundTruthConfig.placement`` times the part's bounding-box diagonal. The tolerance is
+:func:`assemblerl.furniture.shape.cloud_distance` and the distance of the surface
+centroids: the *placement error* is the larger of the mean distance and a quarter of the centroid
+distance (``GroundTruthConfig.centre``), accepted below ``GroundTruthConfig.placement``
+times the part's bounding-box diagonal. The centroid term catches a long part slid along
+its own axis: a table leg shifted up by a quarter of its length still has a mean surface
+distance below the tolerance (most of its shaft lies on the slot's shaft), its centroid
+moved by 18 cm. (A quarter: a Lack leg joined by the site at its other end sits 33 mm
+along its axis from the slot, 3.3 tolerances; the paper counts it correct.) The tolerance is
 needed because paired sites of the IKEA XMLs do not coincide exactly in the assembled pose
 (0 to 23 mm apart), so a correct sequence joined by site frames builds a furniture
 slightly off its target; it still rejects a part attached at a wrong site.
@@ -44,6 +50,7 @@ from assemblerl.furniture.model import Furniture
 from assemblerl.furniture.shape import (
     PartCloud,
     ShapeTolerance,
+    centre_distance,
     cloud_distance,
     self_symmetries,
     shape_classes,
@@ -57,6 +64,9 @@ class GroundTruthConfig:
     :param placement: a part is placed correctly when its mean surface distance to an
         equivalent target slot is below this fraction of its diagonal.
     :param cap: per-point distances are truncated at this fraction of the diagonal.
+    :param centre: the centroid distance counts divided by this in the placement error
+        (a correct part may sit up to ``centre`` times the tolerance off its slot's
+        centroid, e.g. a board slid in its own plane by the IKEA files' site offsets).
     :param shape: tolerances of shape equivalence and symmetry detection.
     :param symmetry: ``"assembly"`` (one seed symmetry for all parts) or ``"part"`` (each
         part its own; the paper's counting convention), see the module docstring.
@@ -64,6 +74,7 @@ class GroundTruthConfig:
 
     placement: float = 0.037
     cap: float = 0.25
+    centre: float = 4.0
     shape: ShapeTolerance = field(default_factory=ShapeTolerance)
     symmetry: str = "assembly"
 
@@ -141,7 +152,11 @@ class GroundTruth:
         cap = self.config.cap * cloud.diagonal
         for q in self.candidate_slots(part):
             for g, rel_targets in enumerate(self._relative_targets):
-                err = cloud_distance(cloud, relative_pose, self.clouds[q], rel_targets[q], cap)
+                err = max(
+                    cloud_distance(cloud, relative_pose, self.clouds[q], rel_targets[q], cap),
+                    centre_distance(cloud, relative_pose, self.clouds[q], rel_targets[q])
+                    / self.config.centre,
+                )
                 if err < errors[g]:
                     errors[g], slots[g] = err, q
         return errors, slots

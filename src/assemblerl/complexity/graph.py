@@ -142,7 +142,9 @@ class PlacementGraph:
             for m in survivors[np.argsort(bound[survivors], kind="stable")]:
                 if ok >> syms[m] & 1:
                     continue
-                if within(cloud, rel, truth.clouds[slots[m]], targets[m], cap, tol):
+                if within(
+                    cloud, rel, truth.clouds[slots[m]], targets[m], cap, tol, truth.config.centre
+                ):
                     ok |= 1 << syms[m]
             if ok and truth.config.symmetry == "part":
                 ok = truth.full_mask
@@ -383,11 +385,21 @@ _CHUNK = 64
 
 
 def within(
-    a: PartCloud, pose_a: np.ndarray, b: PartCloud, pose_b: np.ndarray, cap: float, tol: float
+    a: PartCloud,
+    pose_a: np.ndarray,
+    b: PartCloud,
+    pose_b: np.ndarray,
+    cap: float,
+    tol: float,
+    centre: float | None = None,
 ) -> bool:
-    """``cloud_distance(a, pose_a, b, pose_b, cap) <= tol``, the same test, decided faster."""
+    """``cloud_distance(a, pose_a, b, pose_b, cap) <= tol``, the same test, decided faster;
+    with ``centre``, also the ground truth's centroid term (centroid distance / ``centre``
+    <= ``tol``), i.e. its placement error <= ``tol``."""
     rel_ab = np.linalg.solve(pose_b, pose_a)
     centre_a = rel_ab[:3, :3] @ a.centre + rel_ab[:3, 3]
+    if centre is not None and np.linalg.norm(centre_a - b.centre) > centre * tol:
+        return False
     if np.linalg.norm(centre_a - b.centre) - a.radius - b.radius > cap:
         return cap <= tol
     if not _mean_within(transform_points(rel_ab, a.query), b, cap, tol):

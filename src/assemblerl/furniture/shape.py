@@ -121,6 +121,14 @@ def cloud_distance(
     return max(d_ab, d_ba)
 
 
+def centre_distance(a: PartCloud, pose_a: np.ndarray, b: PartCloud, pose_b: np.ndarray) -> float:
+    """Distance between the surface centroids of part ``a`` at ``pose_a`` and part ``b``
+    at ``pose_b`` (invariant under either part's self-symmetries)."""
+    ca = pose_a[:3, :3] @ a.centre + pose_a[:3, 3]
+    cb = pose_b[:3, :3] @ b.centre + pose_b[:3, 3]
+    return float(np.linalg.norm(ca - cb))
+
+
 def self_symmetries(cloud: PartCloud, tol: float) -> list[np.ndarray]:
     """(4, 4) rigid transforms g in the part frame that map the part onto itself.
 

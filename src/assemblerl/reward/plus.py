@@ -38,7 +38,9 @@ furniture's size (diagonal ``D`` of the target's bounding box):
 
 A step passing all three is rewarded +5, else -5; there is no incompleteness test and
 no early termination on valid actions. One set of constants serves every furniture
-(chosen on the audit of the paper's 11 furniture; see the README).
+(chosen on the audit of the paper's 11 furniture and the procedural table, with every
+wrong first leg of the table; the other procedural furniture were held out: see the
+README).
 """
 
 from __future__ import annotations
@@ -63,15 +65,21 @@ class PlusConfig:
     """Constants of ``assemblerl-plus`` (one set for all furniture; lengths are fractions
     of the furniture's bounding-box diagonal)."""
 
-    tolerance: float = 0.0125
-    """Largest median distance to P^T of the new part's points."""
+    tolerance: float = 0.015
+    """Largest median distance to P^T of the new part's points (correct parts reach 1.4 %
+    on Tvunit and Liden, whose site frames leave parts off their targets)."""
     far: float = 0.03
     """A point farther than this from P^T is far."""
-    max_far: float = 0.15
-    """Largest share of far points of the new part (0.3 let a leg joined through the table
-    top, a quarter of it sticking out above, pass in training)."""
-    max_far_earlier: float = 0.3
-    """Largest share of far points of any earlier part."""
+    max_far: float = 0.02
+    """Largest share of far points of the new part: its 98th-percentile distance to P^T is
+    within ``far``. Correct parts of the audit reach 2.8 % (Klubbo) at that percentile.
+    Earlier versions allowed 30 % and then 15 %; training found legs joined by side
+    distractor sites so that a tenth of the leg sticks out above the table top, which
+    passes 15 % but not 2 %."""
+    max_far_earlier: float = 0.02
+    """Largest share of far points of any earlier part (correct steps of the audit: at
+    most 1.4 %, Ivar shelf; a wrong shelf that drags the side panel along its length by a
+    shelf spacing pushes 2-40 % of the panel out)."""
     overlap: float = 0.0125
     """A point of the new part this close to another part's point overlaps it."""
     max_overlap: float = 0.4

@@ -58,6 +58,7 @@ import numpy as np
 
 from assemblerl.assembly.state import AssemblyState
 from assemblerl.furniture.model import Furniture
+from assemblerl.furniture.shape import PartCloud, ShapeTolerance, self_symmetries
 from assemblerl.geometry.measures import Measures, build_tree, compute_measures
 from assemblerl.geometry.multistart import distinct_poses
 from assemblerl.geometry.registration import (
@@ -97,7 +98,8 @@ class ScorerConfig:
     """Multi-start search of ``robust`` and ``global`` modes."""
     n_anchor: int = 8
     """``robust`` mode: at most this many distinct poses of the seed's global search
-    start every registration (see :attr:`anchor_search`)."""
+    start every registration (see :attr:`anchor_search`), plus the images of the best
+    one under the seed's self-symmetries (a box has four)."""
     anchor_search: MultiStartConfig = field(
         default_factory=lambda: MultiStartConfig(per_rotation=6, n_coarse=60)
     )
@@ -235,15 +237,31 @@ class CloudScorer:
             poses, scores = multi_start(
                 source, self.target_tree, self.target, cfg.anchor_search, self.index
             )
+            # Wherever the seed fits, so does every symmetric image of it: the best pose
+            # composed with each of the seed's self-symmetries comes first, so no turn of
+            # a symmetric seed is missed (a search can find a box-shaped top in two of its
+            # four turns only, and a part fitted under a missing turn is then far off).
+            syms = self.seed_symmetries()
+            best = int(np.argmin(scores))
+            images = np.stack([poses[best] @ g for g in syms])
+            poses = np.concatenate([images, poses])
+            scores = np.concatenate([np.full(len(syms), scores[best]), scores])
             self._anchors = distinct_poses(
                 poses,
                 scores,
-                cfg.n_anchor,
+                cfg.n_anchor + len(syms) - 1,
                 cfg.anchor_shift * self.scale,
                 cfg.anchor_degrees,
                 cfg.anchor_ratio,
             )
         return self._anchors
+
+    def seed_symmetries(self) -> list[np.ndarray]:
+        """(4, 4) rigid motions in the seed's frame that map the seed onto itself (from
+        its mesh; the identity first)."""
+        tol = ShapeTolerance()
+        cloud = PartCloud.of(self.furniture.parts[self.furniture.seed].mesh, tol)
+        return self_symmetries(cloud, tol.symmetry * cloud.diagonal)
 
     def _key(self, state: AssemblyState) -> object:
         key = tuple(sorted(state.connection_key()))
