@@ -88,23 +88,21 @@ def test_leg_stacked_on_identical_leg_is_wrong(lack):
 
 
 def test_leg_slid_along_its_axis_is_wrong():
-    """A leg of the procedural table s1 joined to the side of another leg lands in the same
-    corner, 18 cm up its axis: its mean surface distance to the slot (25 mm) is within the
-    tolerance (26 mm), its centroid 18 cm off is not."""
-    table = load_furniture("proc_table_s1")
+    """A leg of the default table slid 10 cm (a quarter of its length) along its own axis:
+    its mean surface distance to the slot (15.6 mm) is within the tolerance (16.3 mm),
+    because most of its shaft still lies on the slot's shaft; its centroid, 10 cm off, is
+    not. (Found on the procedural table s1, a leg joined to the side of another leg.)"""
+    table = load_furniture("proc_table_s0")
     truth = GroundTruth(table)
-    state = AssemblyState.initial(table)
-    for action in [(0, 1, 1, 1), (0, 2, 4, 1), (0, 0, 3, 1)]:
-        state, _ = state.apply(table, make_action(*action))
-    assert truth.evaluate(state).sr_a is False  # three of four legs: not complete
-    assert truth.evaluate(state).correct == 3
-    state, _ = state.apply(table, make_action(1, 0, 2, 3))
-    evaluation = truth.evaluate(state)
-    assert not evaluation.last_step_correct and evaluation.correct == 3
-    verdict = evaluation.verdicts[-1]
-    assert verdict.error > truth.tolerance(2)
     relaxed = GroundTruth(table, GroundTruthConfig(centre=np.inf))  # mean distance only
-    assert relaxed.evaluate(state).last_step_correct
+    targets = table.target_poses()
+    slot = np.linalg.inv(targets[table.seed]) @ targets[1]
+    assert truth.placement_error(1, slot)[0] < 0.1 * truth.tolerance(1)  # sampling noise
+    slid = slot.copy()
+    slid[:3, 3] += 0.10 * slot[:3, 2]  # the leg's long axis is its z axis
+    tol = truth.tolerance(1)
+    assert relaxed.placement_error(1, slid)[0] < tol < truth.placement_error(1, slid)[0]
+    assert truth.placement_error(1, slid)[0] == pytest.approx(0.10 / 4, rel=0.05)
 
 
 def test_lack_neighbouring_corner_is_correct_by_geometry(lack):

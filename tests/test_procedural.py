@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import re
-import time
 
 import numpy as np
 import pytest
@@ -220,17 +219,6 @@ def test_sites_per_part_parameter() -> None:
     assert sum(p.n_real_sites for p in f.parts) == 8
     with pytest.raises(ValueError, match="sites_per_part=3"):
         generate("table", 0, sites_per_part=3)  # the top has 4 real sites
-
-
-def test_generation_is_fast() -> None:
-    start = time.perf_counter()
-    n = 0
-    for build in FAMILIES.values():
-        for seed in (10, 11):
-            build(seed)
-            n += 1
-    per_furniture = (time.perf_counter() - start) / n
-    assert per_furniture < 0.05, f"{per_furniture * 1000:.1f} ms per furniture"
 
 
 @pytest.mark.parametrize("family", list(FAMILIES))

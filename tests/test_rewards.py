@@ -186,6 +186,35 @@ def test_plus_rejects_a_leg_through_the_top():
     assert reward.step(attach(prev, through, scale=1.0)).reward == -5.0
 
 
+def test_plus_rejects_a_leg_shifted_a_tenth_of_its_length():
+    """The hack training found in the previous constants: a leg joined by a side site so a
+    tenth of it sticks out above the top (8 % of its points far, 15 % were allowed)."""
+    reward = make_reward("assemblerl-plus")
+    prev = score(0.05)
+    shifted = score(0.04, 0, parts={0: [0.001] * 900, 1: [0.001] * 92 + [0.05] * 8})
+    assert reward.step(attach(prev, shifted, scale=1.0)).reward == -5.0
+    snug = score(0.04, 0, parts={0: [0.001] * 900, 1: [0.001] * 99 + [0.05] * 1})
+    assert reward.step(attach(prev, snug, scale=1.0)).reward == 5.0
+
+
+@pytest.mark.slow
+def test_plus_on_the_default_tables_first_leg():
+    """Every way to join a leg to one corner of the default table, through the env (robust
+    registration): the real site is rewarded, each of the five distractors rejected."""
+    from assemblerl.assembly.actions import encode, make_action
+    from assemblerl.env.assembly_env import AssemblyEnv
+
+    env = AssemblyEnv(reward="assemblerl-plus")
+    env.reset(seed=0)
+    f = env.furniture
+    for site in range(f.sites_per_part):
+        env.reset()
+        action = encode(make_action(f.seed, 1, 1, site), f.n_parts, f.sites_per_part)
+        _, reward, _, _, info = env.step(action)
+        assert info["correct"] == (site == 0)
+        assert reward == (5.0 if site == 0 else -5.0), (site, info)
+
+
 def plus_check(s, part, scale):
     from assemblerl.reward.plus import PlusConfig, check_part
 

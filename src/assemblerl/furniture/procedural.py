@@ -35,6 +35,7 @@ from scipy.spatial.transform import Rotation
 
 from assemblerl.errors import UnknownFurnitureError
 from assemblerl.furniture.model import Furniture, Part, Site, largest_part
+from assemblerl.furniture.shape import PartCloud, ShapeTolerance, self_symmetries
 from assemblerl.geometry.transforms import invert_pose, make_pose
 
 DEFAULT_SITES_PER_PART = 6
@@ -90,7 +91,14 @@ def _site_name(group: str, angles: Sequence[float], label: str) -> str:
 
 
 def _fake_sites(mesh: trimesh.Trimesh, real: list[Site], count: int, start: int) -> list[Site]:
-    """``count`` distractors on the surface, by farthest-point order from the real sites.
+    """``count`` distractors on the surface, by farthest-point order from the real sites
+    and from their images under the part's self-symmetries.
+
+    The images matter: a table leg is symmetric end to end, so the point farthest from
+    its real site (top centre) is a corner of its bottom end, next to the site's image;
+    joined there the leg sits flipped, a few centimetres off its slot, where no point-cloud
+    reward can tell it from the sub-2 cm site offsets of the IKEA files. Away from every
+    image, a distractor places the part clearly wrong.
 
     The candidates depend only on the mesh (fixed sampling seed), so identical parts get
     identical distractors. They copy the first real site's group, angles and orientation.
@@ -99,7 +107,11 @@ def _fake_sites(mesh: trimesh.Trimesh, real: list[Site], count: int, start: int)
         return []
     candidates, _ = trimesh.sample.sample_surface(mesh, _N_CANDIDATES, seed=0)
     candidates = np.asarray(candidates, dtype=float)
-    anchors = np.array([s.position for s in real])
+    # primitives are exactly symmetric: a coarse sample and a loose tolerance find it
+    tol = ShapeTolerance(n_points=200, n_reference=4000, symmetry=0.03)
+    cloud = PartCloud.of(mesh, tol)
+    symmetries = self_symmetries(cloud, tol.symmetry * cloud.diagonal)
+    anchors = np.array([(g @ np.append(s.position, 1.0))[:3] for g in symmetries for s in real])
     dist = np.min(np.linalg.norm(candidates[:, None] - anchors[None], axis=2), axis=1)
     sites = []
     for k in range(count):
