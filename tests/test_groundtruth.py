@@ -173,21 +173,30 @@ def test_lack_legs_up_and_down_is_not_a_table(lack):
     assert GroundTruth(lack).evaluate(state).sr_a
 
 
-def test_stool_leg_on_distractor_needs_one_seat_symmetry():
-    """proc_stool_s1: a leg on the seat's distractor ``conn_site4_fake1`` lies 20 mm (mean)
-    from a leg slot of the round seat turned by one of its symmetries, 157 mm from any slot
-    of the seat as the first leg fixed it: wrong after a correct leg, unless each part may
-    pick its own symmetry."""
+def test_stool_leg_under_another_seat_symmetry_is_wrong():
+    """proc_stool_s1: the second leg at its slot turned by a 90-degree symmetry of the
+    round seat shares no seat symmetry with the first leg (3 legs at 120 degrees), so the
+    two cannot both be correct in one assembly; each is correct under some symmetry, which
+    the per-part convention accepts. (Built from relative poses: the procedural distractor
+    sites no longer sit at symmetric images of real sites.)"""
     stool = load_furniture("proc_stool_s1")
-    fake = next(k for k, s in enumerate(stool.seed_part.sites) if s.name.endswith("fake1"))
     legs = [p for p in range(stool.n_parts) if p != stool.seed]
     state, _ = AssemblyState.initial(stool).apply(stool, make_action(stool.seed, 0, legs[0], 0))
-    state, _ = state.apply(stool, make_action(stool.seed, fake, legs[1], 0))
+    state, _ = state.apply(stool, make_action(stool.seed, 1, legs[1], 0))
     strict = GroundTruth(stool)
-    assert [v.correct for v in strict.judge(state)] == [True, False]
-    assert strict.judge(state)[1].error > 0.1
-    assert not strict.last_step_correct(state)
-    assert GroundTruth(stool, GroundTruthConfig(symmetry="part")).last_step_correct(state)
+    loose = GroundTruth(stool, GroundTruthConfig(symmetry="part"))
+    rel = state.relative_poses(stool)
+    first = strict.placement_mask(legs[0], rel[legs[0]])
+    assert first & strict.placement_mask(legs[1], rel[legs[1]])  # both right, as built
+    quarter = next(
+        g for g in strict.seed_symmetries if abs(np.trace(g[:3, :3]) - 1.0) < 1e-6
+    )  # a 90-degree turn (trace 1)
+    turned = quarter @ rel[legs[1]]
+    mask = strict.placement_mask(legs[1], turned)
+    assert mask and not mask & first
+    assert loose.placement_mask(legs[1], turned) == loose.full_mask
+    errors, _ = strict.placement_errors(legs[1], turned)
+    assert errors[0] > 0.05  # 5 cm from every slot of the seat as the first leg fixed it
 
 
 def test_unknown_symmetry_mode_is_an_error():
