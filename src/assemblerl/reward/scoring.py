@@ -239,8 +239,9 @@ class CloudScorer:
             )
             # Wherever the seed fits, so does every symmetric image of it: the best pose
             # composed with each of the seed's self-symmetries comes first, so no turn of
-            # a symmetric seed is missed (a search can find a box-shaped top in two of its
-            # four turns only, and a part fitted under a missing turn is then far off).
+            # a symmetric seed is left to the search to find (a turn missing from the
+            # anchors would leave every part attached under it far from P^T); insurance,
+            # its effect on the audit was not measured on its own.
             syms = self.seed_symmetries()
             best = int(np.argmin(scores))
             images = np.stack([poses[best] @ g for g in syms])
