@@ -180,24 +180,18 @@ def test_fake_sites_avoid_the_symmetric_images_of_real_sites(furniture: Furnitur
     the part flipped a few cm off its slot: a wrong action no point-cloud reward can see.
     Every distractor is >= 10 % of the part's diagonal from every such image (12.8 % is
     the closest over the 12 default furniture)."""
-    from assemblerl.furniture.shape import PartCloud, ShapeTolerance, self_symmetries
+    from assemblerl.furniture.shape import mesh_symmetries
+    from assemblerl.geometry.transforms import transform_points
 
     for part in furniture.parts:
-        real = [s.position for s in part.sites if not s.is_fake]
+        real = np.array([s.position for s in part.sites if not s.is_fake])
         fake = np.array([s.position for s in part.sites if s.is_fake])
-        if not real or not len(fake):
+        if not len(real) or not len(fake):
             continue
-        tol = ShapeTolerance()
-        cloud = PartCloud.of(part.mesh, tol)
-        images = np.array(
-            [
-                (g @ np.append(r, 1.0))[:3]
-                for g in self_symmetries(cloud, tol.symmetry * cloud.diagonal)
-                for r in real
-            ]
-        )
+        images = np.concatenate([transform_points(g, real) for g in mesh_symmetries(part.mesh)])
         nearest = np.linalg.norm(fake[:, None] - images[None], axis=2).min()
-        assert nearest > 0.1 * cloud.diagonal, (part.name, nearest)
+        diagonal = float(np.linalg.norm(part.mesh.extents))
+        assert nearest > 0.1 * diagonal, (part.name, nearest)
 
 
 def test_same_seed_same_furniture_different_seed_different_dimensions() -> None:

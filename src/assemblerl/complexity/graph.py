@@ -398,9 +398,10 @@ def within(
     <= ``tol``), i.e. its placement error <= ``tol``."""
     rel_ab = np.linalg.solve(pose_b, pose_a)
     centre_a = rel_ab[:3, :3] @ a.centre + rel_ab[:3, 3]
-    if centre is not None and np.linalg.norm(centre_a - b.centre) > centre * tol:
+    centres = float(np.linalg.norm(centre_a - b.centre))
+    if centre is not None and centres > centre * tol:
         return False
-    if np.linalg.norm(centre_a - b.centre) - a.radius - b.radius > cap:
+    if centres - a.radius - b.radius > cap:
         return cap <= tol
     if not _mean_within(transform_points(rel_ab, a.query), b, cap, tol):
         return False

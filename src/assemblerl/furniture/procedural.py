@@ -35,8 +35,8 @@ from scipy.spatial.transform import Rotation
 
 from assemblerl.errors import UnknownFurnitureError
 from assemblerl.furniture.model import Furniture, Part, Site, largest_part
-from assemblerl.furniture.shape import PartCloud, ShapeTolerance, self_symmetries
-from assemblerl.geometry.transforms import invert_pose, make_pose
+from assemblerl.furniture.shape import ShapeTolerance, mesh_symmetries
+from assemblerl.geometry.transforms import invert_pose, make_pose, transform_points
 
 DEFAULT_SITES_PER_PART = 6
 DEFAULT_FURNITURE = "proc_table_s0"
@@ -108,10 +108,11 @@ def _fake_sites(mesh: trimesh.Trimesh, real: list[Site], count: int, start: int)
     candidates, _ = trimesh.sample.sample_surface(mesh, _N_CANDIDATES, seed=0)
     candidates = np.asarray(candidates, dtype=float)
     # primitives are exactly symmetric: a coarse sample and a loose tolerance find it
-    tol = ShapeTolerance(n_points=200, n_reference=4000, symmetry=0.03)
-    cloud = PartCloud.of(mesh, tol)
-    symmetries = self_symmetries(cloud, tol.symmetry * cloud.diagonal)
-    anchors = np.array([(g @ np.append(s.position, 1.0))[:3] for g in symmetries for s in real])
+    symmetries = mesh_symmetries(
+        mesh, ShapeTolerance(n_points=200, n_reference=4000, symmetry=0.03)
+    )
+    positions = np.array([s.position for s in real])
+    anchors = np.concatenate([transform_points(g, positions) for g in symmetries])
     dist = np.min(np.linalg.norm(candidates[:, None] - anchors[None], axis=2), axis=1)
     sites = []
     for k in range(count):

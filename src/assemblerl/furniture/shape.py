@@ -147,6 +147,14 @@ def self_symmetries(cloud: PartCloud, tol: float) -> list[np.ndarray]:
     return out
 
 
+def mesh_symmetries(mesh: trimesh.Trimesh, tol: ShapeTolerance | None = None) -> list[np.ndarray]:
+    """:func:`self_symmetries` of ``mesh`` sampled with ``tol`` (default tolerances), at
+    ``tol.symmetry`` times its diagonal."""
+    tol = tol or ShapeTolerance()
+    cloud = PartCloud.of(mesh, tol)
+    return self_symmetries(cloud, tol.symmetry * cloud.diagonal)
+
+
 def same_shape(a: PartCloud, b: PartCloud, tol: float) -> bool:
     """Whether two parts (each in its own frame) are the same shape up to a rigid motion,
     within ``tol`` metres (symmetric mean distance after principal-axes alignment)."""

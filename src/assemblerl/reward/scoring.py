@@ -58,7 +58,7 @@ import numpy as np
 
 from assemblerl.assembly.state import AssemblyState
 from assemblerl.furniture.model import Furniture
-from assemblerl.furniture.shape import PartCloud, ShapeTolerance, self_symmetries
+from assemblerl.furniture.shape import mesh_symmetries
 from assemblerl.geometry.measures import Measures, build_tree, compute_measures
 from assemblerl.geometry.multistart import distinct_poses
 from assemblerl.geometry.registration import (
@@ -260,9 +260,7 @@ class CloudScorer:
     def seed_symmetries(self) -> list[np.ndarray]:
         """(4, 4) rigid motions in the seed's frame that map the seed onto itself (from
         its mesh; the identity first)."""
-        tol = ShapeTolerance()
-        cloud = PartCloud.of(self.furniture.parts[self.furniture.seed].mesh, tol)
-        return self_symmetries(cloud, tol.symmetry * cloud.diagonal)
+        return mesh_symmetries(self.furniture.parts[self.furniture.seed].mesh)
 
     def _key(self, state: AssemblyState) -> object:
         key = tuple(sorted(state.connection_key()))
