@@ -8,7 +8,8 @@ Usage::
 
     python benchmarks/learning_table.py --out learning --steps 2048 --seeds 3 \\
         [--furniture proc_table_s0 lack agne ivar_chair tvunit] \\
-        [--rewards assemblerl assemblerl-plus] [--algos maskable_ppo ppo] [--workers 1]
+        [--rewards assemblerl assemblerl-plus] [--algos maskable_ppo ppo] [--workers 1] \\
+        [--set n_points=3000 learning_rate=1e-3 ...]
 
 Prints one markdown row per (furniture, reward, algorithm): runs solved, first-solved step
 and wall-clock second per seed ("-" = not solved within the budget).
@@ -39,6 +40,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=2048)
     parser.add_argument("--eval-every", type=int, default=128)
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument(
+        "--set", nargs="*", default=[], metavar="KEY=VALUE", help="further TrainConfig fields"
+    )
     args = parser.parse_args()
     print("| furniture | reward | algorithm | solved | first solved: steps | seconds |")
     print("|---|---|---|---|---|---|")
@@ -51,7 +55,7 @@ def main() -> None:
                     masked=algo == "maskable_ppo",
                     eval_every=args.eval_every,
                     stop_when_solved=True,
-                )
+                ).with_overrides(args.set)
                 cells = make_grid([1], args.seeds, [furniture], [reward])
                 start = time.perf_counter()
                 results = run_grid(cells, Path(args.out) / algo, base, workers=args.workers)

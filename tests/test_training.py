@@ -118,3 +118,40 @@ class _Predictor:
 
     def predict(self, obs, deterministic=True, **_):
         return self.fn(self.env, obs), None
+
+
+def test_with_overrides_reads_json_values_and_names_bad_fields():
+    config = TrainConfig(**TINY).with_overrides(
+        ["learning_rate=1e-3", "ent-coef=0", "masked=true", "furniture=lack"]
+    )
+    assert config.learning_rate == 1e-3 and config.ent_coef == 0 and config.masked is True
+    assert config.furniture == "lack" and config.n_steps == TINY["n_steps"]
+    with pytest.raises(ValueError, match=r"unknown config field 'lr'.*learning_rate"):
+        TrainConfig().with_overrides(["lr=1e-3"])
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        TrainConfig().with_overrides(["learning_rate"])
+
+
+@pytest.mark.slow
+def test_cli_repeats_a_run_from_its_config_with_overrides(run_dir, tmp_path):
+    from typer.testing import CliRunner
+
+    from assemblerl.cli import app
+
+    runner = CliRunner()
+    config_file = str(run_dir / "config.json")
+    args = ["train", "--config", config_file, "--set", "steps=32", "--set", "seed=3"]
+    result = runner.invoke(app, [*args, "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    (new_dir,) = tmp_path.iterdir()
+    expected = TrainConfig.load(run_dir / "config.json").with_overrides(["steps=32", "seed=3"])
+    assert TrainConfig.load(new_dir / "config.json") == expected
+    assert [r["timesteps"] for r in read_metrics(new_dir)] == [32]
+    both = runner.invoke(
+        app, ["train", "--config", config_file, "--seed", "1", "--out", str(tmp_path)]
+    )
+    assert both.exit_code == 2 and "--set" in both.output
+    bad = runner.invoke(
+        app, ["train", "--config", config_file, "--set", "nope=1", "--out", str(tmp_path)]
+    )
+    assert bad.exit_code == 2 and "unknown config field 'nope'" in bad.output

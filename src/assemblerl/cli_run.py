@@ -24,7 +24,26 @@ def _fail(exc: Exception) -> None:
     raise typer.Exit(2)
 
 
+_CONFIG_EXCLUSIVE = (
+    "furniture",
+    "reward",
+    "steps",
+    "seed",
+    "masked",
+    "n_envs",
+    "library",
+    "registration",
+    "encoder",
+    "encoder_weights",
+    "n_points",
+    "eval_every",
+    "stop_when_solved",
+)
+"""Options that ``--config`` replaces (giving both is an error)."""
+
+
 def train_command(
+    ctx: typer.Context,
     furniture: Annotated[
         str, typer.Argument(help="Furniture name (short paper names need --library).")
     ] = DEFAULT_FURNITURE,
@@ -48,14 +67,43 @@ def train_command(
     resume: Annotated[
         OptionalPath, typer.Option(help="Continue this run directory where it stopped.")
     ] = None,
+    config_file: Annotated[
+        OptionalPath,
+        typer.Option(
+            "--config",
+            help="Train with this config.json (e.g. an earlier run's, to repeat it exactly).",
+        ),
+    ] = None,
+    overrides: Annotated[
+        Optional[list[str]],  # noqa: UP045
+        typer.Option(
+            "--set",
+            help="KEY=VALUE: set any TrainConfig field (learning_rate=1e-3, ent_coef=0, ...).",
+        ),
+    ] = None,
 ) -> None:
     """Train a policy with PPO; writes a run directory (config, metrics, models, logs)."""
     from assemblerl.training import TrainConfig, train
     from assemblerl.training import resume as resume_run
 
     try:
+        given = [
+            name
+            for name in _CONFIG_EXCLUSIVE
+            # by name: typer may bring its own copy of click's ParameterSource enum
+            if getattr(ctx.get_parameter_source(name), "name", None) == "COMMANDLINE"
+        ]
         if resume is not None:
+            if given or config_file is not None or overrides:
+                raise ValueError("--resume continues a run as configured: give no other options")
             run_dir = resume_run(resume)
+        elif config_file is not None:
+            if given:
+                raise ValueError(
+                    f"--config gives every setting; change them with --set, not {given}"
+                )
+            config = TrainConfig.load(config_file).with_overrides(overrides or [])
+            run_dir = train(config, out)
         else:
             config = TrainConfig(
                 furniture=furniture,
@@ -71,7 +119,7 @@ def train_command(
                 n_points=n_points,
                 eval_every=eval_every,
                 stop_when_solved=stop_when_solved,
-            )
+            ).with_overrides(overrides or [])
             run_dir = train(config, out)
     except (AssemblerlError, ValueError, FileNotFoundError) as exc:
         _fail(exc)

@@ -24,7 +24,7 @@ import json
 import os
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -155,6 +155,25 @@ class TrainConfig:
 
     def save(self, path: Path) -> None:
         atomic_write_text(path, json.dumps(asdict(self), indent=2, sort_keys=True) + "\n")
+
+    def with_overrides(self, pairs: Sequence[str]) -> TrainConfig:
+        """A copy with fields set from ``KEY=VALUE`` strings (the CLI's ``--set``); a
+        value is read as JSON (``1e-3``, ``0``, ``true``, ``{"a": 1}``), else kept as text.
+        ``ValueError`` names a malformed pair or an unknown field and lists the valid ones."""
+        known = {f.name for f in dataclasses.fields(self)}
+        changes: dict[str, Any] = {}
+        for pair in pairs:
+            key, sep, text = pair.partition("=")
+            key = key.strip().replace("-", "_")
+            if not sep or not key:
+                raise ValueError(f"--set expects KEY=VALUE, got {pair!r}")
+            if key not in known:
+                raise ValueError(f"unknown config field {key!r}; valid: {sorted(known)}")
+            try:
+                changes[key] = json.loads(text)
+            except json.JSONDecodeError:
+                changes[key] = text
+        return dataclasses.replace(self, **changes)
 
     @classmethod
     def load(cls, path: Path) -> TrainConfig:
