@@ -5,7 +5,8 @@ Prints per furniture and reward: the share of geometrically correct steps given 
 per-step incompleteness / incorrectness along the first correct order.
 
 Run: ``python benchmarks/reward_audit.py [--library ../shared/furniture/assemblerl]
-[--furniture lack] [--registration robust official] [--save audit.pkl]``
+[--furniture lack] [--registration robust official] [--save audit.pkl]``; procedural
+names (``--furniture proc_table_s1 proc_chair_s0``) come from the built-in library.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def main() -> None:
                 name,
                 args.rewards,
                 mode,
-                args.library,
+                None if name.startswith("proc_") else args.library,  # procedural: built in
                 n_orders=args.orders,
                 n_wrong=args.wrong,
             )

@@ -165,16 +165,41 @@ def _board_and_bracket(bracket_x: float, with_slot: bool):
 def test_plus_accepts_a_bracket_on_a_board_but_not_a_part_in_no_slot():
     reward = make_reward("assemblerl-plus")
     prev = score(0.05)
-    # half the bracket's points overlap the board (within 1.25 cm), yet its slot in the
+    # half the bracket's points lie on the board (within 1.25 cm), yet its slot in the
     # target is new surface only it explains (scale 1 m: cover radius 1.5 cm)
     clamped = _board_and_bracket(0.2, with_slot=True)
     check = plus_check(clamped, 1, 1.0)
-    assert check.overlap_share == 0.5 and check.gain_share > 0.25
+    assert check.gain_share > 0.25
     assert reward.step(attach(prev, clamped, scale=1.0)).reward == 5.0
     # the same bracket where the target has the board only: nothing new is explained
     misplaced = _board_and_bracket(0.2, with_slot=False)
     assert plus_check(misplaced, 1, 1.0).gain_share < 0.1
     assert reward.step(attach(prev, misplaced, scale=1.0)).reward == -5.0
+
+
+def _boards(offset: float):
+    """Target: two 0.5 x 0.5 m boards side by side (z = 0, x in [0, 0.5] and [0.5, 1]).
+    Assembly: board 0 on the first slot, board 1 ``offset`` along x and 14 mm up (on the
+    target surface within the 15 mm cover radius, yet no point within 12.5 mm of board
+    0: it does not overlap board 0 by the earlier versions' overlap test)."""
+    g = np.arange(0.0, 0.5, 0.01)
+    board = np.array([(x, y, 0.0) for x in g for y in g])
+    target = np.vstack([board, board + np.array([0.5, 0.0, 0.0])])
+    points = np.vstack([board, board + np.array([offset, 0.0, 0.014])])
+    parts = {0: [0.001] * len(board), 1: [0.001] * len(board)}
+    return score(0.04, 0, parts=parts, points=points, target=target)
+
+
+def test_plus_rejects_a_part_beside_an_identical_one():
+    """Bernhard's wrong step of the audit: a side frame joined 2 cm beside the other one
+    by a distractor site lies on the target surface and overlaps little, but explains
+    only ~20 % of new surface (a correct part: >= 34 % in the audits)."""
+    reward = make_reward("assemblerl-plus")
+    prev = score(0.05)
+    beside = _boards(0.1)  # 80 % of it on the first board's slot
+    assert 0.1 < plus_check(beside, 1, 1.0).gain_share < 0.25
+    assert reward.step(attach(prev, beside, scale=1.0)).reward == -5.0
+    assert reward.step(attach(prev, _boards(0.5), scale=1.0)).reward == 5.0
 
 
 def test_plus_rejects_a_leg_through_the_top():

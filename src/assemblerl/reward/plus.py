@@ -19,7 +19,9 @@ at every step. The audit shows three ways this fails:
 An overlap test (share of the new part's points close to other parts) catches exact
 duplicates, but a part lying flat on another part's face where the target has that
 face only (a leg on a table top, a backrest on a seat) overlaps it by just 35-50%, as
-much as a correct part touching its neighbours along a face does.
+much as a correct part touching its neighbours along a face does; and a part 2 cm
+beside an identical one (Bernhard's side frames) overlaps it by 13 %. What tells them
+apart is how much target surface the new part alone explains (check 3).
 
 So every attached part is judged on its own points, with tolerances relative to the
 furniture's size (diagonal ``D`` of the target's bounding box):
@@ -30,10 +32,8 @@ furniture's size (diagonal ``D`` of the target's bounding box):
    farther than ``far * D`` (a wrong part that drags the registration shows here);
 3. *new surface*: of the target points within ``cover * D`` of the new part, the share
    that no other part comes within ``cover * D`` of (the target surface only the new
-   part explains) is at least ``min_gain``; a part whose points overlap others (more
-   than ``max_overlap`` of them within ``overlap * D`` of another part's points) must
-   explain at least ``min_gain_overlapping``. A duplicate explains nothing new (the
-   target has one layer where the assembly has two), a part lying on another one
+   part explains) is at least ``min_gain``. A duplicate explains nothing new (the target
+   has one layer where the assembly has two), a part lying on or just beside another
    little; a correct part touching its neighbours explains its free faces.
 
 A step passing all three is rewarded +5, else -5; there is no incompleteness test and
@@ -80,23 +80,19 @@ class PlusConfig:
     """Largest share of far points of any earlier part (correct steps of the audit: at
     most 1.4 %, Ivar shelf; a wrong shelf that drags the side panel along its length by a
     shelf spacing pushes 2-40 % of the panel out)."""
-    overlap: float = 0.0125
-    """A point of the new part this close to another part's point overlaps it."""
-    max_overlap: float = 0.4
-    """Largest share of overlapping points of the new part that needs no more than
-    ``min_gain`` of new surface (parts that touch others along an edge or a face)."""
     cover: float = 0.015
     """A target point this close to a point of P^t is explained by that point's part
     (about twice the median distance of a correctly placed part's points to P^T, the
     sampling noise of two 5000-10000 point clouds)."""
-    min_gain: float = 0.1
-    """Smallest share of new surface of any new part (rejects a part lying exactly on
-    another, which explains ~0-5%)."""
-    min_gain_overlapping: float = 0.25
-    """Smallest share of new surface of an overlapping new part (in the audit, wrong
-    parts lying on another part explain 0-20%, correct parts touching others along a
-    face 30-40%). Liden's small brackets, whose correct placements overlap the boards
-    they clamp by 85-97%, explain only 2-18% at this resolution and stay rejected."""
+    min_gain: float = 0.25
+    """Smallest share of new surface of a new part. In the audits (the 11 paper
+    furniture and the 12 procedural ones, robust registration) correct parts explain at
+    least 34 % (Klubbo), except Liden's small
+    brackets (2-18 %: they clamp the boards, so nearly all the surface they cover is the
+    boards' too; rejected); wrong parts lying on another part explain 0-20 %, among them
+    Bernhard's side frame joined 2 cm beside the other one (20 %). Earlier versions
+    asked 10 % of parts whose points overlap others by at most 40 % (within 1.25 % of D),
+    25 % of the others; that Bernhard frame overlapped by 13 % and passed."""
     correct: float = 5.0
     wrong: float = -5.0
     invalid: InvalidConfig = field(default_factory=InvalidConfig)
@@ -109,7 +105,6 @@ class PartCheck:
     median: float
     far_share: float
     worst_earlier_far_share: float
-    overlap_share: float
     gain_share: float
     """Share of the target points near the new part that only it explains (1 when
     no target point is near, or the score carries no target)."""
@@ -119,7 +114,7 @@ def check_part(score: Score, part: int, scale: float, config: PlusConfig) -> Par
     """Measure ``part`` of ``score`` for the three checks (see the module docstring)."""
     dist = score.part_distances(part)
     if len(dist) == 0:  # too small to get a point: nothing to judge it by
-        return PartCheck(0.0, 0.0, 0.0, 0.0, 1.0)
+        return PartCheck(0.0, 0.0, 0.0, 1.0)
     far = config.far * scale
     earlier = [
         float(np.mean(score.part_distances(int(q)) > far))
@@ -128,18 +123,13 @@ def check_part(score: Score, part: int, scale: float, config: PlusConfig) -> Par
     ]
     mine = score.labels == part
     others = score.points[~mine]
-    overlap, gain = 0.0, 1.0
-    if len(others):
-        others_tree = cKDTree(others)
-        near = others_tree.query(score.points[mine], k=1, workers=1)[0]
-        overlap = float(np.mean(near < config.overlap * scale))
-        if score.target is not None:
-            gain = _gain(score.points[mine], others_tree, score.target, config.cover * scale)
+    gain = 1.0
+    if len(others) and score.target is not None:
+        gain = _gain(score.points[mine], cKDTree(others), score.target, config.cover * scale)
     return PartCheck(
         median=float(np.median(dist)),
         far_share=float(np.mean(dist > far)),
         worst_earlier_far_share=max(earlier, default=0.0),
-        overlap_share=overlap,
         gain_share=gain,
     )
 
@@ -177,7 +167,6 @@ class AssembleRLPlusReward(Reward):
             and c.far_share <= cfg.max_far
             and c.worst_earlier_far_share <= cfg.max_far_earlier
             and c.gain_share >= cfg.min_gain
-            and (c.overlap_share <= cfg.max_overlap or c.gain_share >= cfg.min_gain_overlapping)
         )
         value = cfg.correct if ok else cfg.wrong
         return RewardResult(value, False, {"reward_part_checks": value})
