@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from assemblerl.audit import audit_furniture, summarize
+from assemblerl.furniture.procedural import is_procedural_name
 from assemblerl.presets import SHORT_NAMES
 
 DEFAULT_LIBRARY = Path(__file__).resolve().parents[2] / "shared" / "furniture" / "assemblerl"
@@ -42,7 +43,7 @@ def main() -> None:
                 name,
                 args.rewards,
                 mode,
-                None if name.startswith("proc_") else args.library,  # procedural: built in
+                None if is_procedural_name(name) else args.library,
                 n_orders=args.orders,
                 n_wrong=args.wrong,
             )

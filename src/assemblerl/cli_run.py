@@ -24,22 +24,9 @@ def _fail(exc: Exception) -> None:
     raise typer.Exit(2)
 
 
-_CONFIG_EXCLUSIVE = (
-    "furniture",
-    "reward",
-    "steps",
-    "seed",
-    "masked",
-    "n_envs",
-    "library",
-    "registration",
-    "encoder",
-    "encoder_weights",
-    "n_points",
-    "eval_every",
-    "stop_when_solved",
-)
-"""Options that ``--config`` replaces (giving both is an error)."""
+_NOT_SETTINGS = ("out", "resume", "config_file", "overrides")
+"""``train`` parameters that are not run settings: every other one is replaced by
+``--config`` (giving both is an error)."""
 
 
 def train_command(
@@ -89,9 +76,10 @@ def train_command(
     try:
         given = [
             name
-            for name in _CONFIG_EXCLUSIVE
+            for name in ctx.params
             # by name: typer may bring its own copy of click's ParameterSource enum
-            if getattr(ctx.get_parameter_source(name), "name", None) == "COMMANDLINE"
+            if name not in _NOT_SETTINGS
+            and getattr(ctx.get_parameter_source(name), "name", None) == "COMMANDLINE"
         ]
         if resume is not None:
             if given or config_file is not None or overrides:
