@@ -7,6 +7,7 @@ import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
+from assemblerl.geometry.kdtree import PointTree
 from assemblerl.geometry.measures import (
     MeasureConfig,
     chamfer,
@@ -33,12 +34,13 @@ def test_zero_on_identical_clouds(clouds) -> None:
     assert (m.incompleteness, m.incorrectness, m.chamfer, m.partial_to_target) == (0, 0, 0, 0)
 
 
-def test_match_brute_force(clouds) -> None:
+@pytest.mark.parametrize("make_tree", [cKDTree, PointTree])
+def test_match_brute_force(clouds, make_tree) -> None:
     partial, target = clouds
     d = cdist(partial, target)  # Euclidean, not squared
     p2t, t2p = d.min(axis=1), d.min(axis=0)
     d_th = float(np.median(p2t))
-    tp, tt = cKDTree(partial), cKDTree(target)
+    tp, tt = make_tree(partial), make_tree(target)
     np.testing.assert_allclose(nn_distances(partial, tt), p2t, rtol=1e-12)
     assert incompleteness(target, tp) == pytest.approx(t2p.mean(), rel=1e-12)
     assert incorrectness(partial, tt, d_th) == np.count_nonzero(p2t > d_th)

@@ -11,8 +11,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
-from scipy.spatial import cKDTree
 
+from assemblerl.geometry.kdtree import Tree
+from assemblerl.geometry.measures import build_tree
 from assemblerl.geometry.transforms import AXIS_ROTATIONS, make_pose, transform_points
 
 
@@ -39,7 +40,7 @@ def sample_part(mesh: trimesh.Trimesh, n: int, seed: int = 0) -> np.ndarray:
     return np.asarray(points, dtype=float)
 
 
-def mean_nn(a: np.ndarray, tree_b: cKDTree, cap: float = np.inf) -> float:
+def mean_nn(a: np.ndarray, tree_b: Tree, cap: float = np.inf) -> float:
     """Mean Euclidean distance from each point of ``a`` (n, 3) to its nearest point in b,
     each distance truncated at ``cap`` (a far query is both slow and uninformative)."""
     dist, _ = tree_b.query(a, distance_upper_bound=cap, workers=1)
@@ -91,10 +92,10 @@ class PartCloud:
         )
 
     @property
-    def tree(self) -> cKDTree:
+    def tree(self) -> Tree:
         tree = self.__dict__.get("_tree")
         if tree is None:
-            tree = cKDTree(self.reference)
+            tree = build_tree(self.reference)
             object.__setattr__(self, "_tree", tree)
         return tree
 

@@ -9,8 +9,9 @@ those pairs; the loop stops when BOTH fitness and rmse change by less than
 ``relative_fitness`` / ``relative_rmse`` between two iterations (Open3D calls them
 relative but compares absolute differences; so do we).
 
-Speed: the target :class:`scipy.spatial.cKDTree` is built once by the caller. Inside
-the loop the nearest neighbours stay exact but most tree searches are skipped
+Speed: the target KD-tree (:func:`~assemblerl.geometry.measures.build_tree`) is built
+once by the caller. Inside the loop the nearest neighbours stay exact but most tree
+searches are skipped
 (:class:`~assemblerl.geometry.nearest.CachedNearest`). Optional Anderson acceleration
 cuts the iterations.
 """
@@ -20,9 +21,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from assemblerl.geometry.kdtree import Tree
 from assemblerl.geometry.measures import check_points, check_tree
 from assemblerl.geometry.nearest import CachedNearest
 
@@ -100,8 +101,8 @@ def _rigid_fit_batch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray) -> n
     total = weights.sum(axis=1)
     valid = total > 0.0
     w = weights / np.where(valid, total, 1.0)[:, None]
-    c_src = np.einsum("sk,skj->sj", w, src)
-    c_dst = np.einsum("sk,skj->sj", w, dst)
+    c_src = np.matmul(w[:, None], src)[:, 0]  # BLAS: much faster than einsum here
+    c_dst = np.matmul(w[:, None], dst)[:, 0]
     cov = np.matmul((src - c_src[:, None]).transpose(0, 2, 1) * w[:, None], dst - c_dst[:, None])
     u, _, vt = np.linalg.svd(cov)
     # reflection guard: flip the least significant axis when det(V U^T) < 0
@@ -114,6 +115,23 @@ def _rigid_fit_batch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray) -> n
     return out
 
 
+def _rigid_fit_uniform(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Unweighted Kabsch of S problems: src, dst (S, k, 3) -> (S, 4, 4)."""
+    mean = np.full((1, src.shape[1]), 1.0 / src.shape[1])
+    c_src, c_dst = (mean @ src)[:, 0], (mean @ dst)[:, 0]  # ~15x faster than .mean(axis=1)
+    cov = np.matmul(src.transpose(0, 2, 1), dst) - src.shape[1] * (
+        c_src[:, :, None] * c_dst[:, None, :]
+    )
+    u, _, vt = np.linalg.svd(cov)
+    # reflection guard: flip the least significant axis when det(V U^T) < 0
+    vt[:, 2] *= np.where(np.linalg.det(np.matmul(u, vt)) < 0.0, -1.0, 1.0)[:, None]
+    rot = np.matmul(vt.transpose(0, 2, 1), u.transpose(0, 2, 1))
+    out = np.tile(np.eye(4), (len(src), 1, 1))
+    out[:, :3, :3] = rot
+    out[:, :3, 3] = c_dst - np.einsum("sij,sj->si", rot, c_src)
+    return out
+
+
 def _rigid_fit_masked(src: np.ndarray, dst: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Unweighted Kabsch of the pairs selected by ``mask`` (n,) -> (4, 4) (fast path)."""
     if not mask.all():
@@ -121,7 +139,8 @@ def _rigid_fit_masked(src: np.ndarray, dst: np.ndarray, mask: np.ndarray) -> np.
     out = np.eye(4)
     if len(src) == 0:
         return out
-    c_src, c_dst = src.mean(axis=0), dst.mean(axis=0)
+    mean = np.full(len(src), 1.0 / len(src))
+    c_src, c_dst = mean @ src, mean @ dst  # BLAS: ~10x faster than .mean(axis=0)
     u, _, vt = np.linalg.svd(src.T @ dst - len(src) * np.outer(c_src, c_dst))
     if np.linalg.det(u @ vt) < 0.0:
         vt[2] = -vt[2]
@@ -246,7 +265,7 @@ def _rotation_matrix(vec: np.ndarray) -> np.ndarray:
 
 
 def _icp(
-    src: np.ndarray, target: np.ndarray, tree: cKDTree, config: ICPConfig, init: np.ndarray
+    src: np.ndarray, target: np.ndarray, tree: Tree, config: ICPConfig, init: np.ndarray
 ) -> ICPResult:
     max_d = config.max_correspondence_distance
     nearest = CachedNearest(
@@ -283,7 +302,7 @@ def _icp(
 
 
 def check_inputs(
-    source: np.ndarray, target_tree: cKDTree, target_points: np.ndarray
+    source: np.ndarray, target_tree: Tree, target_points: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     src = check_points(source, "source")
     target = check_points(target_points, "target_points")
@@ -293,7 +312,7 @@ def check_inputs(
 
 def icp(
     source: np.ndarray,
-    target_tree: cKDTree,
+    target_tree: Tree,
     target_points: np.ndarray,
     config: ICPConfig = ICPConfig(),
     init: np.ndarray | None = None,
@@ -304,7 +323,7 @@ def icp(
     ----------
     source : (n, 3) float
         Cloud to move.
-    target_tree : cKDTree of ``target_points`` (built once by the caller)
+    target_tree : tree (PointTree or cKDTree) of ``target_points`` (built once by the caller)
     target_points : (m, 3) float
     config : ICPConfig
     init : (4, 4) float or None

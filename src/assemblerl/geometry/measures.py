@@ -4,8 +4,9 @@ All distances are EUCLIDEAN, following the official code (Open3D's
 ``compute_point_cloud_distance``), not squared as written in the paper's Eqs. (1)-(2):
 ``d_th = 1.5 cm`` is a distance, not a squared distance.
 
-Nearest neighbours come from :class:`scipy.spatial.cKDTree`; the target tree is built
-once by the caller (:func:`build_tree`) and reused across steps.
+Nearest neighbours come from a KD-tree (:class:`~assemblerl.geometry.kdtree.PointTree`,
+or a :class:`scipy.spatial.cKDTree`); the target tree is built once by the caller
+(:func:`build_tree`) and reused across steps.
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
+
+from assemblerl.geometry.kdtree import PointTree, Tree
 
 
 @dataclass(frozen=True)
@@ -50,14 +52,10 @@ class Measures:
     n_target: int
 
 
-def build_tree(points: np.ndarray) -> cKDTree:
-    """:class:`cKDTree` of (n, 3) points, built for the queries of this package.
-
-    Sliding-midpoint splits (``balanced_tree=False``) and 64-point leaves answer queries
-    far from the data, e.g. target points of parts missing from the partial assembly,
-    about 2-3x faster than scipy's defaults, and near ones as fast.
-    """
-    return cKDTree(check_points(points), leafsize=64, balanced_tree=False, compact_nodes=False)
+def build_tree(points: np.ndarray) -> PointTree:
+    """KD-tree of (n, 3) points for the queries of this package (see
+    :mod:`assemblerl.geometry.kdtree` for why pykdtree)."""
+    return PointTree(check_points(points))
 
 
 def check_points(points: np.ndarray, name: str = "points", min_points: int = 1) -> np.ndarray:
@@ -72,10 +70,13 @@ def check_points(points: np.ndarray, name: str = "points", min_points: int = 1) 
     return pts
 
 
-def check_tree(tree: cKDTree, name: str = "tree", n_points: int | None = None) -> cKDTree:
-    """``ValueError`` unless ``tree`` is a 3-D :class:`cKDTree` (of ``n_points`` points)."""
-    if not isinstance(tree, cKDTree):
-        raise ValueError(f"{name} must be a scipy.spatial.cKDTree, got {type(tree).__name__}")
+def check_tree(tree: Tree, name: str = "tree", n_points: int | None = None) -> Tree:
+    """``ValueError`` unless ``tree`` is a 3-D :class:`PointTree` or cKDTree (of
+    ``n_points`` points)."""
+    if not isinstance(tree, Tree):
+        raise ValueError(
+            f"{name} must be a PointTree or scipy.spatial.cKDTree, got {type(tree).__name__}"
+        )
     if tree.m != 3 or tree.n == 0:
         raise ValueError(f"{name} must hold a non-empty (n, 3) cloud, got ({tree.n}, {tree.m})")
     if n_points is not None and tree.n != n_points:
@@ -83,13 +84,13 @@ def check_tree(tree: cKDTree, name: str = "tree", n_points: int | None = None) -
     return tree
 
 
-def nn_distances(query: np.ndarray, tree: cKDTree) -> np.ndarray:
+def nn_distances(query: np.ndarray, tree: Tree) -> np.ndarray:
     """Euclidean distance from every query point to its nearest neighbour in ``tree``.
 
     Parameters
     ----------
     query : (n, 3) float
-    tree : cKDTree of an (m, 3) cloud, m >= 1
+    tree : Tree of an (m, 3) cloud, m >= 1
 
     Returns
     -------
@@ -102,20 +103,20 @@ def nn_distances(query: np.ndarray, tree: cKDTree) -> np.ndarray:
     return tree.query(pts, k=1, workers=1)[0]
 
 
-def incompleteness(target_pts: np.ndarray, partial_tree: cKDTree) -> float:
+def incompleteness(target_pts: np.ndarray, partial_tree: Tree) -> float:
     """Incompleteness (paper Eq. 1, Euclidean): mean distance from P^T to P^t.
 
     Parameters
     ----------
     target_pts : (m, 3) float
         Target cloud P^T.
-    partial_tree : cKDTree of the registered partial cloud P^t
+    partial_tree : Tree of the registered partial cloud P^t
     """
     return float(np.mean(nn_distances(check_points(target_pts, "target_pts"), partial_tree)))
 
 
 def incorrectness(
-    partial_pts: np.ndarray, target_tree: cKDTree, d_th: float = MeasureConfig.d_th
+    partial_pts: np.ndarray, target_tree: Tree, d_th: float = MeasureConfig.d_th
 ) -> int:
     """Incorrectness (paper Eq. 2, Euclidean): points of P^t farther than ``d_th`` from P^T.
 
@@ -123,7 +124,7 @@ def incorrectness(
     ----------
     partial_pts : (n, 3) float
         Registered partial cloud P^t.
-    target_tree : cKDTree of the target cloud P^T
+    target_tree : Tree of the target cloud P^T
     d_th : float
         Distance threshold in metres; a point counts when its distance is ``> d_th``.
     """
@@ -140,7 +141,7 @@ def incorrectness(
     return int(np.count_nonzero(dist > d_th))
 
 
-def chamfer(a: np.ndarray, b: np.ndarray, tree_a: cKDTree, tree_b: cKDTree) -> float:
+def chamfer(a: np.ndarray, b: np.ndarray, tree_a: Tree, tree_b: Tree) -> float:
     """Chamfer distance ``mean_a min_b |a-b| + mean_b min_a |a-b|``, Euclidean as the
     official code.
 
@@ -148,7 +149,7 @@ def chamfer(a: np.ndarray, b: np.ndarray, tree_a: cKDTree, tree_b: cKDTree) -> f
     ----------
     a : (n, 3) float
     b : (m, 3) float
-    tree_a, tree_b : cKDTree of ``a`` and of ``b``
+    tree_a, tree_b : Tree of ``a`` and of ``b``
     """
     a = check_points(a, "a")
     b = check_points(b, "b")
@@ -160,7 +161,7 @@ def chamfer(a: np.ndarray, b: np.ndarray, tree_a: cKDTree, tree_b: cKDTree) -> f
 def compute_measures(
     partial_pts: np.ndarray,
     target_pts: np.ndarray,
-    target_tree: cKDTree,
+    target_tree: Tree,
     d_th: float = MeasureConfig.d_th,
     partial_to_target: np.ndarray | None = None,
 ) -> Measures:
@@ -172,7 +173,7 @@ def compute_measures(
         Partial cloud P^t, already registered onto the target.
     target_pts : (m, 3) float
         Target cloud P^T.
-    target_tree : cKDTree of ``target_pts`` (built once by the caller)
+    target_tree : Tree of ``target_pts`` (built once by the caller)
     d_th : float
         Incorrectness threshold in metres (Euclidean).
     partial_to_target : (n,) float or None

@@ -13,9 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from assemblerl.geometry.icp import _rigid_fit_batch, check_inputs
+from assemblerl.geometry.kdtree import Tree
 from assemblerl.geometry.measures import build_tree, check_points, check_tree
 from assemblerl.geometry.transforms import AXIS_ROTATIONS
 
@@ -109,7 +109,7 @@ def _main_axis(dirs: np.ndarray, cos_tol: float) -> np.ndarray:
     return np.linalg.eigh(members.T @ members)[1][:, -1]
 
 
-def _dominant_axes(points: np.ndarray, tree: cKDTree, search: MultiStartConfig) -> list:
+def _dominant_axes(points: np.ndarray, tree: Tree, search: MultiStartConfig) -> list:
     """Frame (3, 3) of the most common surface normal direction at ``points`` (k, 3) (a
     board's faces) and the most common one across it (its edges); [] if none."""
     _, index = tree.query(points, k=search.frame_neighbours, workers=1)
@@ -127,7 +127,7 @@ def _dominant_axes(points: np.ndarray, tree: cKDTree, search: MultiStartConfig) 
     return [np.column_stack([first, second, np.cross(first, second)])]
 
 
-def _frames(points: np.ndarray, tree: cKDTree, search: MultiStartConfig) -> list[np.ndarray]:
+def _frames(points: np.ndarray, tree: Tree, search: MultiStartConfig) -> list[np.ndarray]:
     """Candidate axis frames of a cloud: from dominant normals, then principal axes."""
     rng = np.random.default_rng(search.seed)
     probe = points[rng.choice(len(points), min(search.frame_points, len(points)), replace=False)]
@@ -169,7 +169,7 @@ class TargetIndex:
     def build(
         cls,
         points: np.ndarray,
-        tree: cKDTree | None = None,
+        tree: Tree | None = None,
         spacing: float = 0.01,
         padding: float = 0.1,
         search: MultiStartConfig | None = None,
@@ -197,14 +197,21 @@ class TargetIndex:
         return cls(pts, frames, origin, spacing, shape - 1, strides, rep[tuple(index)].ravel())
 
     def _voxels(self, query: np.ndarray) -> np.ndarray:
-        cells = ((query - self.origin) / self.spacing).astype(np.int64)
-        np.clip(cells, 0, self.upper, out=cells)
-        return cells @ self.strides
+        cells = ((query - self.origin) * (1.0 / self.spacing)).astype(np.int64)
+        # clip and flatten in one pass (truncation toward zero differs from floor only
+        # below the grid, where both clip to 0)
+        return np.ravel_multi_index(
+            tuple(np.moveaxis(cells, -1, 0)), tuple(self.upper + 1), mode="clip"
+        )
+
+    def nearest_index(self, query: np.ndarray) -> np.ndarray:
+        """Indices (...) of the approximate nearest target points of points (..., 3)."""
+        return self.nearest[self._voxels(query)]
 
     def query(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Approximate NN of points (..., 3): distances (...) and indices (...) of a
         target point within about ``spacing * sqrt(3)`` of the nearest one."""
-        index = self.nearest[self._voxels(query)]
+        index = self.nearest_index(query)
         diff = query - self.points[index]
         return np.sqrt(np.einsum("...j,...j->...", diff, diff)), index
 
@@ -283,7 +290,7 @@ def _hypotheses(
 def _batched_icp(
     src: np.ndarray,
     starts: np.ndarray,
-    tree: cKDTree,
+    tree: Tree,
     target: np.ndarray,
     iterations: int,
     max_d: float,
@@ -306,7 +313,7 @@ def _batched_icp(
 
 def multi_start(
     source: np.ndarray,
-    target_tree: cKDTree,
+    target_tree: Tree,
     target_points: np.ndarray,
     search: MultiStartConfig = MultiStartConfig(),
     index: TargetIndex | None = None,

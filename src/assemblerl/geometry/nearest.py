@@ -1,13 +1,14 @@
 """Exact nearest neighbours of moving query points with few tree searches.
 
 :class:`CachedNearest` answers the nearest-target-point queries of an ICP loop exactly
-while skipping most :class:`scipy.spatial.cKDTree` searches once the pose moves little.
+while skipping most KD-tree searches once the pose moves little.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
+
+from assemblerl.geometry.kdtree import Tree
 
 
 class CachedNearest:
@@ -31,7 +32,7 @@ class CachedNearest:
 
     def __init__(
         self,
-        tree: cKDTree,
+        tree: Tree,
         target: np.ndarray,
         max_distance: float,
         k: int = 6,

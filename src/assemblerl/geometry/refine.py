@@ -20,9 +20,15 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from assemblerl.geometry.icp import ICPConfig, ICPResult, _icp, _rigid_fit_batch, check_inputs
+from assemblerl.geometry.icp import (
+    ICPConfig,
+    ICPResult,
+    _icp,
+    _rigid_fit_uniform,
+    check_inputs,
+)
+from assemblerl.geometry.kdtree import Tree
 from assemblerl.geometry.multistart import MultiStartConfig, TargetIndex, multi_start
 
 DEFAULT_ICP = ICPConfig()
@@ -68,20 +74,31 @@ def voxel_icp(
     index : TargetIndex of the target
     iterations : int
         At most this many steps; fewer when no point moves more than ``tolerance``.
+        Starts at a fixed point (same correspondences as at the step before) are not
+        iterated further.
 
     Returns
     -------
     poses : (S, 4, 4) float
     """
     poses = np.array(starts, dtype=np.float64)
-    weights = np.ones((len(poses), len(source)))
+    active = np.arange(len(poses))
     moved = np.matmul(source[None], poses[:, :3, :3].transpose(0, 2, 1)) + poses[:, None, :3, 3]
+    previous = None
     for _ in range(iterations):
-        nearest = index.query(moved)[1]
-        poses = _rigid_fit_batch(moved, index.points[nearest], weights) @ poses
-        new = np.matmul(source[None], poses[:, :3, :3].transpose(0, 2, 1)) + poses[:, None, :3, 3]
+        nearest = index.nearest_index(moved)
+        if previous is not None:
+            # a start whose correspondences repeat is at a fixed point (its next fit is
+            # the identity): drop it, so only the moving ones are iterated
+            going = np.any(nearest != previous, axis=1)
+            active, moved, nearest = active[going], moved[going], nearest[going]
+            if len(active) == 0:
+                break
+        poses[active] = _rigid_fit_uniform(moved, index.points[nearest]) @ poses[active]
+        rot, shift = poses[active, :3, :3], poses[active, None, :3, 3]
+        new = np.matmul(source[None], rot.transpose(0, 2, 1)) + shift
         step = float(np.max(np.abs(new - moved)))
-        moved = new
+        moved, previous = new, nearest
         if step < tolerance:
             break
     return poses
@@ -89,7 +106,7 @@ def voxel_icp(
 
 def fast_icp(
     source: np.ndarray,
-    target_tree: cKDTree,
+    target_tree: Tree,
     target_points: np.ndarray,
     config: ICPConfig = DEFAULT_ICP,
     fast: FastICPConfig | None = None,
@@ -103,7 +120,7 @@ def fast_icp(
     Parameters
     ----------
     source : (n, 3) float
-    target_tree : cKDTree of ``target_points``
+    target_tree : tree (PointTree or cKDTree) of ``target_points``
     target_points : (m, 3) float
     config : ICPConfig of the exact stages (correspondence distance, stopping rule)
     fast : FastICPConfig (defaults when None)
@@ -132,18 +149,39 @@ def fast_icp(
     return _icp(src, target, target_tree, exact, pose)
 
 
-def _scores(src: np.ndarray, poses: np.ndarray, tree: cKDTree, max_d: float) -> np.ndarray:
-    """RMS distance (S,) of ``src`` (k, 3) moved by each of ``poses`` (S, 4, 4) to the
-    target, distances capped at ``max_d`` (the ICP objective)."""
+def _scores(
+    src: np.ndarray, poses: np.ndarray, tree: Tree, max_d: float, tie_ratio: float, near: float
+) -> np.ndarray:
+    """RMS distances (S,) of ``src`` (k, 3) moved by each of ``poses`` (S, 4, 4) to the
+    target, distances capped at ``max_d`` (the ICP objective), exact for every pose
+    within ``tie_ratio`` of the best one; the others get a lower bound that is already
+    above that, so the ranking of the close ones and the tie test are exact.
+
+    Why: a search bounded by ``near`` is several times faster than an unbounded one for
+    points far from the target (poses fitting nowhere). Every point beyond ``near`` counts
+    ``near`` in the lower bound; only the close poses measure their far points exactly.
+    """
+    near = min(near, max_d)
     moved = np.matmul(src[None], poses[:, :3, :3].transpose(0, 2, 1)) + poses[:, None, :3, 3]
-    dist = tree.query(moved.reshape(-1, 3), k=1, workers=1, distance_upper_bound=max_d)[0]
-    dist = np.minimum(dist, max_d).reshape(len(poses), len(src))
-    return np.sqrt(np.mean(dist**2, axis=1))
+    dist = tree.query(moved.reshape(-1, 3), k=1, distance_upper_bound=near)[0]
+    dist = dist.reshape(len(poses), len(src))
+    far = np.isinf(dist)
+    scores = np.sqrt(np.mean(np.where(far, near, dist) ** 2, axis=1))  # lower bounds
+    best = np.inf
+    for i in np.argsort(scores, kind="stable"):
+        if scores[i] > best * tie_ratio:
+            break
+        if far[i].any():
+            exact = tree.query(moved[i][far[i]], k=1, distance_upper_bound=max_d)[0]
+            dist[i, far[i]] = np.minimum(exact, max_d)
+            scores[i] = np.sqrt(np.mean(dist[i] ** 2))
+        best = min(best, scores[i])
+    return scores
 
 
 def refine_starts(
     source: np.ndarray,
-    target_tree: cKDTree,
+    target_tree: Tree,
     target_points: np.ndarray,
     starts: np.ndarray,
     config: ICPConfig = DEFAULT_ICP,
@@ -175,7 +213,8 @@ def refine_starts(
         if fast.voxel_points:
             head = src[np.random.default_rng(fast.seed).permutation(len(src))[: fast.voxel_points]]
             poses = voxel_icp(head, poses, index, fast.voxel_iterations, fast.voxel_tolerance)
-        scores = _scores(middle, poses, target_tree, config.max_correspondence_distance)
+        max_d = config.max_correspondence_distance
+        scores = _scores(middle, poses, target_tree, max_d, search.tie_ratio, search.truncation)
         ranked = np.argsort(scores, kind="stable")
         best = scores[ranked[0]] * search.tie_ratio
         finals = [poses[i] for i in ranked[: search.n_final] if scores[i] <= best]
@@ -202,7 +241,7 @@ def refine_starts(
 
 def robust_register(
     source: np.ndarray,
-    target_tree: cKDTree,
+    target_tree: Tree,
     target_points: np.ndarray,
     config: ICPConfig = DEFAULT_ICP,
     search: MultiStartConfig = DEFAULT_SEARCH,
@@ -228,7 +267,7 @@ def robust_register(
     Parameters
     ----------
     source : (n, 3) float
-    target_tree : cKDTree of ``target_points``
+    target_tree : tree (PointTree or cKDTree) of ``target_points``
     target_points : (m, 3) float
     config : ICPConfig of the full-resolution refinement
     search : MultiStartConfig

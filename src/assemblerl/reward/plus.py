@@ -48,8 +48,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 
+from assemblerl.geometry.kdtree import Tree
+from assemblerl.geometry.measures import build_tree
 from assemblerl.reward.base import (
     InvalidConfig,
     Reward,
@@ -125,7 +126,7 @@ def check_part(score: Score, part: int, scale: float, config: PlusConfig) -> Par
     others = score.points[~mine]
     gain = 1.0
     if len(others) and score.target is not None:
-        gain = _gain(score.points[mine], cKDTree(others), score.target, config.cover * scale)
+        gain = _gain(score.points[mine], build_tree(others), score.target, config.cover * scale)
     return PartCheck(
         median=float(np.median(dist)),
         far_share=float(np.mean(dist > far)),
@@ -134,7 +135,7 @@ def check_part(score: Score, part: int, scale: float, config: PlusConfig) -> Par
     )
 
 
-def _gain(part: np.ndarray, others: cKDTree, target: np.ndarray, radius: float) -> float:
+def _gain(part: np.ndarray, others: Tree, target: np.ndarray, radius: float) -> float:
     """Share of the target points within ``radius`` of ``part`` (k, 3) that are farther
     than ``radius`` from every point of ``others`` (1 when none is near ``part``)."""
     box = np.all(
@@ -143,7 +144,7 @@ def _gain(part: np.ndarray, others: cKDTree, target: np.ndarray, radius: float) 
     candidates = target[box]
     if len(candidates) == 0:
         return 1.0
-    to_part = cKDTree(part).query(candidates, k=1, workers=1, distance_upper_bound=radius)[0]
+    to_part = build_tree(part).query(candidates, k=1, workers=1, distance_upper_bound=radius)[0]
     covered = candidates[to_part < radius]
     if len(covered) == 0:
         return 1.0

@@ -1,0 +1,67 @@
+"""Exact nearest neighbours in a fixed 3-D cloud: the KD-tree every measure and ICP uses.
+
+:class:`PointTree` answers the queries this package makes (k nearest, optionally within
+a distance bound) with the subset of :class:`scipy.spatial.cKDTree`'s API it needs, so
+any function taking a tree accepts either. It wraps :mod:`pykdtree` rather than scipy:
+on this package's queries (5000-10000 surface points, queries on or near the surface)
+pykdtree returns the same neighbours 1.3-2x faster on one thread, and spreads a query
+over the cores with OpenMP (2.5-3x on 2 cores); ``benchmarks/kdtree_bench.py`` prints
+the ratios. Results do not depend on the number of threads (each query point is
+answered on its own), so runs stay reproducible; ``OMP_NUM_THREADS`` sets it.
+
+Ties (two target points at exactly the same distance) may be broken differently than
+by cKDTree; distances are the same.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pykdtree.kdtree import KDTree
+from scipy.spatial import cKDTree
+
+
+class PointTree:
+    """KD-tree of an (n, 3) cloud with cKDTree's ``query`` conventions.
+
+    :param points: (n, 3) float64 cloud, n >= 1 (copied).
+    :param leafsize: points per leaf (32 measured fastest on these clouds).
+    """
+
+    def __init__(self, points: np.ndarray, leafsize: int = 32) -> None:
+        self.data = np.array(points, dtype=np.float64, order="C")
+        if self.data.ndim != 2 or len(self.data) == 0:
+            raise ValueError(f"PointTree needs a non-empty (n, d) array, got {self.data.shape}")
+        self.data.setflags(write=False)
+        self.n, self.m = self.data.shape
+        self._tree = KDTree(self.data, leafsize=leafsize)
+
+    def __reduce__(self) -> tuple:  # pickled by its points (the C tree is not picklable)
+        return (PointTree, (self.data,))
+
+    def query(
+        self,
+        x: np.ndarray,
+        k: int = 1,
+        distance_upper_bound: float = np.inf,
+        workers: int | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Distances and indices of the ``k`` nearest points of every row of ``x``
+        (shape ``x.shape[:-1]`` for k = 1, else with a last axis of k), nearest first.
+        Neighbours not within ``distance_upper_bound`` (strictly) come back as distance
+        inf and index ``n``, as with cKDTree. ``workers`` is accepted for cKDTree
+        compatibility and ignored (see the module docstring for threads)."""
+        del workers
+        pts = np.asarray(x, dtype=np.float64)
+        shape = pts.shape[:-1]
+        flat = np.ascontiguousarray(pts.reshape(-1, self.m))
+        if len(flat) == 0:
+            tail = () if k == 1 else (k,)
+            return np.empty((*shape, *tail)), np.empty((*shape, *tail), dtype=np.int64)
+        bound = None if np.isinf(distance_upper_bound) else float(distance_upper_bound)
+        dist, index = self._tree.query(flat, k=k, distance_upper_bound=bound)
+        tail = () if k == 1 else (k,)
+        return dist.reshape(*shape, *tail), index.astype(np.int64).reshape(*shape, *tail)
+
+
+Tree = PointTree | cKDTree
+"""A tree any function of this package accepts."""
