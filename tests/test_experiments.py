@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
-from assemblerl.experiments import Cell, make_grid, parse_tables, run_grid
+from assemblerl.experiments import Cell, _one_thread_per_worker, make_grid, parse_tables, run_grid
 from assemblerl.report import write_report
 from assemblerl.training import TrainConfig, read_metrics
 
@@ -61,3 +63,14 @@ def test_local_and_ray_backends_agree_and_reruns_skip(tmp_path):
 def test_unknown_backend(tmp_path):
     with pytest.raises(ValueError, match="backend"):
         run_grid(CELLS, tmp_path, BASE, backend="slurm")
+
+
+def test_workers_get_one_kdtree_thread_unless_set(monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    with _one_thread_per_worker():
+        assert os.environ["OMP_NUM_THREADS"] == "1"
+    assert "OMP_NUM_THREADS" not in os.environ
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    with _one_thread_per_worker():
+        assert os.environ["OMP_NUM_THREADS"] == "2"
+    assert os.environ["OMP_NUM_THREADS"] == "2"

@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from multiprocessing import get_context
 from pathlib import Path
@@ -144,9 +145,27 @@ def run_grid(
     if n == 1:
         return [run_cell(c, str(grid_dir), base_dict) for c in cells]
     # spawn: torch and forked worker processes do not mix
-    with ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn")) as pool:
+    with (
+        _one_thread_per_worker(),
+        ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn")) as pool,
+    ):
         futures = [pool.submit(run_cell, c, str(grid_dir), base_dict) for c in cells]
         return [f.result() for f in futures]
+
+
+@contextmanager
+def _one_thread_per_worker() -> Iterator[None]:
+    """Spawned workers inherit ``OMP_NUM_THREADS=1`` unless the user set it: the KD-tree
+    queries (pykdtree, OpenMP) of n workers on n cores would otherwise run n x cores
+    spinning threads. Results do not depend on it; Ray does the same for its tasks."""
+    if "OMP_NUM_THREADS" in os.environ:
+        yield
+        return
+    os.environ["OMP_NUM_THREADS"] = "1"
+    try:
+        yield
+    finally:
+        del os.environ["OMP_NUM_THREADS"]
 
 
 def _run_ray(
