@@ -222,7 +222,7 @@ def test_fast_count_equals_plain_search(mode, rule):
 @needs_shared
 @pytest.mark.parametrize(
     ("name", "strict", "loose", "real", "label"),
-    [("desk_mikael_1064", 52, 116, 14, 8), ("chair_agne_0007", 88, 88, 2, 1)],
+    [("desk_mikael_1064", 52, 76, 14, 8), ("chair_agne_0007", 88, 88, 2, 1)],
 )
 def test_paper_counts_by_rule(name, strict, loose, real, label):
     """Measured counts (benchmarks/table1_counts.py); fast and plain agree on Mikael."""
@@ -236,3 +236,62 @@ def test_paper_counts_by_rule(name, strict, loose, real, label):
     assert count_correct_sequences(furniture, rule="label").correct == label
     if name == "desk_mikael_1064":
         assert count_correct_sequences(furniture, truth, method="plain").correct == strict
+        plain = count_correct_sequences(furniture, seed_symmetry="part", method="plain")
+        assert plain.correct == loose
+
+
+def test_same_shape_searches_a_square_footprint():
+    """A part with a square footprint has arbitrary principal axes in that plane: two
+    samples of it (one turned 30 degrees in the plane) are still the same shape; a part
+    10 % shorter in that plane is not."""
+    import trimesh
+
+    from assemblerl.furniture.shape import PartCloud, ShapeTolerance, same_shape
+    from assemblerl.geometry.transforms import make_pose
+
+    tol = ShapeTolerance()
+    block = trimesh.creation.box(extents=(0.127, 0.083, 0.127))
+    turn = np.array(
+        [[np.cos(0.5), 0.0, np.sin(0.5)], [0.0, 1.0, 0.0], [-np.sin(0.5), 0.0, np.cos(0.5)]]
+    )
+    turned = block.copy().apply_transform(make_pose(np.array([0.3, 0.0, -0.1]), turn))
+    a, b = PartCloud.of(block, tol, seed=0), PartCloud.of(turned, tol, seed=5)
+    limit = tol.equivalence * a.diagonal
+    assert same_shape(a, b, limit) and same_shape(b, a, limit)
+    shorter = PartCloud.of(trimesh.creation.box(extents=(0.127, 0.083, 0.114)), tol, seed=1)
+    assert not same_shape(a, shorter, limit)
+
+
+@needs_shared
+@pytest.mark.slow
+def test_ivar_shelf_boards_are_one_shape_and_its_real_site_count_is_the_papers():
+    """Ivar shelf's five boards are the same mesh with a square footprint: one shape class
+    (principal axes alone split them into three), and with real sites only the count is
+    the paper's 14,400."""
+    from assemblerl.furniture.mjcf import load_mjcf
+
+    furniture = load_mjcf(PAPER / "shelf_ivar_0678.xml", seed="0_part0")
+    truth = GroundTruth(furniture)
+    assert [truth.candidate_slots(p) for p in range(1, 6)] == [[1, 2, 3, 4, 5]] * 5
+    assert count_correct_sequences(furniture, truth, rule="real-sites").correct == 14_400
+    assert count_correct_sequences(furniture, truth).correct == 28_800
+
+
+@needs_shared
+def test_two_boards_cannot_share_a_slot():
+    """Ivar shelf's boards fit a slot within the placement tolerance 2 cm off it, so two
+    boards 4 cm apart would both fill the slot between them; the second takes the first
+    one's slot and is wrong."""
+    from assemblerl.furniture.mjcf import load_mjcf
+
+    furniture = load_mjcf(PAPER / "shelf_ivar_0678.xml", seed="0_part0")
+    truth = GroundTruth(furniture)
+    state = AssemblyState.initial(furniture)
+    for action in (make_action(0, 4, 2, 4), make_action(0, 2, 4, 4)):
+        state, _ = state.apply(furniture, action)
+        assert truth.last_step_correct(state)
+    beside, _ = state.apply(furniture, make_action(1, 5, 4, 3))  # board 1 on board 4
+    rel = beside.relative_poses(furniture)
+    assert 0.03 < np.linalg.norm(rel[1][:3, 3] - rel[4][:3, 3]) < 0.05
+    assert truth.placement_mask(1, rel[1])  # alone it would fill a slot...
+    assert not truth.last_step_correct(beside)  # ...but that slot is board 4's

@@ -118,6 +118,32 @@ class GroundTruth:
         self._relative_targets = np.stack(
             [np.stack([g @ t_seed_inv @ t for t in self._targets]) for g in self.seed_symmetries]
         )
+        self.slot_gaps = self._slot_gaps()
+        """Per part: two attached parts of its shape whose centroids are closer than this
+        claim one slot (see :meth:`overlaps`); 0 when no such gap exists."""
+
+    def _slot_gaps(self) -> list[float]:
+        """Per part: the smallest distance between the centroids of two target slots of its
+        shape, less twice the farthest a correct part's centroid may be from its slot's
+        (``centre`` times the tolerance); 0 for a shape with one slot. Two correct parts in
+        different slots are never closer than this."""
+        centres = np.array(
+            [
+                t[:3, :3] @ c.centre + t[:3, 3]
+                for t, c in zip(self._targets, self.clouds, strict=True)
+            ]
+        )
+        gaps = []
+        for p in range(self.furniture.n_parts):
+            mates = [q for q, c in enumerate(self.classes) if c == self.classes[p]]
+            if len(mates) < 2:
+                gaps.append(0.0)
+                continue
+            d = np.linalg.norm(centres[mates][:, None] - centres[mates][None], axis=2)
+            closest = float(d[~np.eye(len(mates), dtype=bool)].min())
+            slack = 2.0 * self.config.centre * max(self.tolerance(q) for q in mates)
+            gaps.append(max(closest - slack, 0.0))  # one value per shape: a symmetric test
+        return gaps
 
     def candidate_slots(self, part: int) -> list[int]:
         """Parts whose target slot ``part`` may fill (same shape, not the seed)."""
@@ -178,17 +204,22 @@ class GroundTruth:
         return self.config.placement * self.clouds[part].diagonal
 
     def overlaps(self, state: AssemblyState, part: int, earlier: list[int]) -> bool:
-        """Whether ``part`` lies on one of the ``earlier`` attached parts of the same shape
-        (two parts cannot fill one slot; e.g. a leg joined to an identical leg by the same
-        site coincides with it)."""
+        """Whether ``part`` takes the slot of one of the ``earlier`` attached parts of the
+        same shape (two parts cannot fill one slot): it lies on it (e.g. a leg joined to
+        an identical leg by the same site coincides with it), or their centroids are
+        closer than :attr:`slot_gaps` allows two correct parts to be (Ivar shelf's boards,
+        8 cm tall, pass the placement tolerance for a slot 2 cm off: two boards 4 cm apart
+        would otherwise both fill the slot between them)."""
         cap = self.config.cap * self.clouds[part].diagonal
         for other in earlier:
             if self.classes[other] != self.classes[part]:
                 continue
-            d = cloud_distance(
-                self.clouds[part], state.poses[part], self.clouds[other], state.poses[other], cap
-            )
-            if d <= self.tolerance(part):
+            a, b = self.clouds[part], self.clouds[other]
+            if centre_distance(a, state.poses[part], b, state.poses[other]) < self.slot_gaps[part]:
+                return True
+            if cloud_distance(a, state.poses[part], b, state.poses[other], cap) <= self.tolerance(
+                part
+            ):
                 return True
         return False
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from assemblerl.complexity.rules import site_allowed
 from assemblerl.furniture.model import Furniture, Site
-from assemblerl.furniture.shape import PartCloud, mean_nn
+from assemblerl.furniture.shape import PartCloud, centre_distance, mean_nn
 from assemblerl.geometry.transforms import invert_pose, transform_points
 from assemblerl.groundtruth import GroundTruth
 
@@ -170,10 +170,17 @@ class PlacementGraph:
         lo = np.array([self.box_lo[b] for b in parts])[:, None]
         hi = np.array([self.box_hi[b] for b in parts])[:, None]
         bound = self._box_bound(pts + rel_ab[:, None, :3, 3], lo, hi, cap)
-        out = set()
+        # the ground truth's centroid test (two parts closer than its slot gap take one slot)
+        centres = np.array(
+            [
+                centre_distance(cloud, world_a, truth.clouds[b], w)
+                for b, w in zip(parts, worlds, strict=True)
+            ]
+        )
+        out = {earlier[i] for i in np.flatnonzero(centres < truth.slot_gaps[a])}
         for i in np.flatnonzero(bound <= tol):
             u = earlier[i]
-            if within(cloud, world_a, truth.clouds[parts[i]], worlds[i], cap, tol):
+            if u not in out and within(cloud, world_a, truth.clouds[parts[i]], worlds[i], cap, tol):
                 out.add(u)
         return out
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
+from assemblerl.geometry.icp import rigid_fit
 from assemblerl.geometry.kdtree import Tree
 from assemblerl.geometry.measures import build_tree
 from assemblerl.geometry.transforms import AXIS_ROTATIONS, make_pose, transform_points
@@ -156,17 +157,59 @@ def mesh_symmetries(mesh: trimesh.Trimesh, tol: ShapeTolerance | None = None) ->
     return self_symmetries(cloud, tol.symmetry * cloud.diagonal)
 
 
+def _spins(vals: np.ndarray, rel_tol: float = 0.05, step_deg: float = 10.0) -> list[np.ndarray]:
+    """Rotations about a principal axis whose two other eigenvalues are (nearly) equal, in
+    ``step_deg`` steps: such a part's principal axes in that plane are arbitrary (a part
+    with a square footprint), so the plane's orientation must be searched. Identity only
+    when no two eigenvalues are that close."""
+    scale = rel_tol * max(vals.max(), 1e-12)
+    for axis in range(3):
+        a, b = (i for i in range(3) if i != axis)
+        if abs(vals[a] - vals[b]) <= scale:
+            angles = np.radians(np.arange(0.0, 360.0, step_deg))
+            return [_axis_rotation(axis, t) for t in angles]
+    return [np.eye(3)]
+
+
+def _axis_rotation(axis: int, angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    a, b = (i for i in range(3) if i != axis)
+    rot = np.eye(3)
+    rot[a, a], rot[a, b], rot[b, a], rot[b, b] = c, -s, s, c
+    return rot
+
+
+def _refine(a: PartCloud, pose_a: np.ndarray, b: PartCloud, iterations: int) -> np.ndarray:
+    """A few point-to-point ICP steps of a's queries onto b's surface (b in its frame)."""
+    pose = pose_a
+    for _ in range(iterations):
+        moved = transform_points(pose, a.query)
+        _, index = b.tree.query(moved)
+        pose = rigid_fit(moved, b.reference[index]) @ pose
+    return pose
+
+
 def same_shape(a: PartCloud, b: PartCloud, tol: float) -> bool:
     """Whether two parts (each in its own frame) are the same shape up to a rigid motion,
-    within ``tol`` metres (symmetric mean distance after principal-axes alignment)."""
+    within ``tol`` metres: the symmetric mean distance after aligning their principal
+    axes (every axis assignment the eigenvalues allow; a plane of equal eigenvalues is
+    searched in 10-degree turns), the best few alignments refined by a short ICP."""
     ca, axa, va = principal_frame(a.reference)
     cb, axb, vb = principal_frame(b.reference)
     if np.any(np.abs(np.sqrt(va) - np.sqrt(vb)) > 3 * tol + 0.05 * np.sqrt(va)):
         return False
+    poses, dists = [], []
     for rot in candidate_rotations(va):
-        r = axb @ rot @ axa.T  # a's principal frame onto b's
-        pose_a = make_pose(cb - r @ ca, r)
-        if cloud_distance(a, pose_a, b, np.eye(4)) < tol:
+        for spin in _spins(va):
+            r = axb @ rot @ spin @ axa.T  # a's principal frame onto b's
+            pose_a = make_pose(cb - r @ ca, r)
+            d = cloud_distance(a, pose_a, b, np.eye(4), cap=20 * tol)
+            if d < tol:
+                return True
+            poses.append(pose_a)
+            dists.append(d)
+    for i in np.argsort(dists)[:3]:
+        if cloud_distance(a, _refine(a, poses[i], b, 10), b, np.eye(4)) < tol:
             return True
     return False
 
