@@ -295,3 +295,50 @@ def test_two_boards_cannot_share_a_slot():
     assert 0.03 < np.linalg.norm(rel[1][:3, 3] - rel[4][:3, 3]) < 0.05
     assert truth.placement_mask(1, rel[1])  # alone it would fill a slot...
     assert not truth.last_step_correct(beside)  # ...but that slot is board 4's
+
+
+@needs_shared
+@pytest.mark.parametrize("name", ["shelf_ivar_0678", "table_lack_0825", "shelf_liden_0922"])
+def test_placement_errors_equal_trying_every_slot(name):
+    """The centroid bound skips slots; errors and slots are those of trying them all."""
+    from scipy.spatial.transform import Rotation
+
+    from assemblerl.furniture.mjcf import load_mjcf
+    from assemblerl.furniture.shape import centre_distance, cloud_distance
+    from assemblerl.geometry.transforms import make_pose
+
+    furniture = load_mjcf(PAPER / f"{name}.xml")
+    truth = GroundTruth(furniture)
+    rng = np.random.default_rng(0)
+    targets = truth._relative_targets
+    checked = 0
+    for part in range(furniture.n_parts):
+        if part == furniture.seed:
+            continue
+        cloud = truth.clouds[part]
+        cap = truth.config.cap * cloud.diagonal
+        slot_poses = [targets[0][q] for q in truth.candidate_slots(part)]
+        nudges = [
+            make_pose(
+                rng.normal(0.0, 0.01, 3), Rotation.from_rotvec(rng.normal(0, 0.05, 3)).as_matrix()
+            )
+            for _ in slot_poses
+        ]
+        near = [p @ n for p, n in zip(slot_poses, nudges, strict=True)]  # near a slot
+        for pose in [*near, random_pose(rng, 0.3)]:
+            errors, slots = truth._placement_errors(part, pose)
+            for g, rel in enumerate(targets):
+                want = min(
+                    (
+                        max(
+                            cloud_distance(cloud, pose, truth.clouds[q], rel[q], cap),
+                            centre_distance(cloud, pose, truth.clouds[q], rel[q])
+                            / truth.config.centre,
+                        ),
+                        q,
+                    )
+                    for q in truth.candidate_slots(part)
+                )
+                assert (errors[g], slots[g]) == pytest.approx(want, rel=0, abs=0)
+                checked += 1
+    assert checked > 20

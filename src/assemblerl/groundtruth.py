@@ -118,6 +118,15 @@ class GroundTruth:
         self._relative_targets = np.stack(
             [np.stack([g @ t_seed_inv @ t for t in self._targets]) for g in self.seed_symmetries]
         )
+        self._slot_centres = (
+            np.einsum(
+                "gnij,nj->gni",
+                self._relative_targets[:, :, :3, :3],
+                np.array([c.centre for c in self.clouds]),
+            )
+            + self._relative_targets[:, :, :3, 3]
+        )
+        """(symmetries, N, 3): every target slot's surface centroid relative to the seed."""
         self.slot_gaps = self._slot_gaps()
         """Per part: two attached parts of its shape whose centroids are closer than this
         claim one slot (see :meth:`overlaps`); 0 when no such gap exists."""
@@ -176,14 +185,22 @@ class GroundTruth:
         errors, slots = np.full(n_sym, np.inf), np.full(n_sym, -1)
         cloud = self.clouds[part]
         cap = self.config.cap * cloud.diagonal
-        for q in self.candidate_slots(part):
-            for g, rel_targets in enumerate(self._relative_targets):
+        # the centroid term alone bounds every slot's error from below: slots are tried
+        # nearest first and the rest skipped once none can beat the best (the same result
+        # as trying all, ties to the lowest slot index; ~80x faster on Liden)
+        centre = relative_pose[:3, :3] @ cloud.centre + relative_pose[:3, 3]
+        bounds = np.linalg.norm(self._slot_centres - centre, axis=2) / self.config.centre
+        candidates = self.candidate_slots(part)
+        for g, rel_targets in enumerate(self._relative_targets):
+            for q in sorted(candidates, key=lambda q: (bounds[g, q], q)):
+                if bounds[g, q] > errors[g] * (1.0 + 1e-9):  # margin: rounding of the bound
+                    break
                 err = max(
                     cloud_distance(cloud, relative_pose, self.clouds[q], rel_targets[q], cap),
                     centre_distance(cloud, relative_pose, self.clouds[q], rel_targets[q])
                     / self.config.centre,
                 )
-                if err < errors[g]:
+                if err < errors[g] or (err == errors[g] and q < slots[g]):
                     errors[g], slots[g] = err, q
         return errors, slots
 

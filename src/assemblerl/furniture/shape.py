@@ -189,15 +189,16 @@ def _refine(a: PartCloud, pose_a: np.ndarray, b: PartCloud, iterations: int) -> 
     return pose
 
 
-def same_shape(a: PartCloud, b: PartCloud, tol: float) -> bool:
-    """Whether two parts (each in its own frame) are the same shape up to a rigid motion,
-    within ``tol`` metres: the symmetric mean distance after aligning their principal
-    axes (every axis assignment the eigenvalues allow; a plane of equal eigenvalues is
-    searched in 10-degree turns), the best few alignments refined by a short ICP."""
+def shape_alignment(a: PartCloud, b: PartCloud, tol: float) -> np.ndarray | None:
+    """A rigid motion (4, 4) taking part ``a`` (in its frame) onto part ``b`` (in its
+    frame) within ``tol`` metres (symmetric mean distance), or None when they are not the
+    same shape. Candidates align their principal axes (every axis assignment the
+    eigenvalues allow; a plane of equal eigenvalues is searched in 10-degree turns); the
+    best few are refined by a short ICP."""
     ca, axa, va = principal_frame(a.reference)
     cb, axb, vb = principal_frame(b.reference)
     if np.any(np.abs(np.sqrt(va) - np.sqrt(vb)) > 3 * tol + 0.05 * np.sqrt(va)):
-        return False
+        return None
     poses, dists = [], []
     for rot in candidate_rotations(va):
         for spin in _spins(va):
@@ -205,13 +206,20 @@ def same_shape(a: PartCloud, b: PartCloud, tol: float) -> bool:
             pose_a = make_pose(cb - r @ ca, r)
             d = cloud_distance(a, pose_a, b, np.eye(4), cap=20 * tol)
             if d < tol:
-                return True
+                return pose_a
             poses.append(pose_a)
             dists.append(d)
     for i in np.argsort(dists)[:3]:
-        if cloud_distance(a, _refine(a, poses[i], b, 10), b, np.eye(4)) < tol:
-            return True
-    return False
+        pose_a = _refine(a, poses[i], b, 10)
+        if cloud_distance(a, pose_a, b, np.eye(4)) < tol:
+            return pose_a
+    return None
+
+
+def same_shape(a: PartCloud, b: PartCloud, tol: float) -> bool:
+    """Whether two parts (each in its own frame) are the same shape up to a rigid motion,
+    within ``tol`` metres (:func:`shape_alignment` finds one)."""
+    return shape_alignment(a, b, tol) is not None
 
 
 def shape_classes(clouds: list[PartCloud], rel_tol: float) -> list[int]:
