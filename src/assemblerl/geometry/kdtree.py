@@ -4,8 +4,8 @@
 a distance bound) with the subset of :class:`scipy.spatial.cKDTree`'s API it needs, so
 any function taking a tree accepts either. It wraps :mod:`pykdtree` rather than scipy:
 on this package's queries (5000-10000 surface points, queries on or near the surface)
-pykdtree returns the same neighbours 1.3-2x faster on one thread, and spreads a query
-over the cores with OpenMP (2.5-3x on 2 cores); ``benchmarks/kdtree_bench.py`` prints
+pykdtree returns the same neighbours a median 1.6x faster on one thread, and spreads a
+query over the cores with OpenMP (2.1x on 2 cores); ``benchmarks/kdtree_bench.py`` prints
 the ratios. Results do not depend on the number of threads (each query point is
 answered on its own), so runs stay reproducible; ``OMP_NUM_THREADS`` sets it.
 
