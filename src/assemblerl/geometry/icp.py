@@ -93,6 +93,18 @@ class ICPResult:
     distances: np.ndarray
 
 
+def _kabsch(cov: np.ndarray, c_src: np.ndarray, c_dst: np.ndarray) -> np.ndarray:
+    """Rigid transforms (S, 4, 4) from cross-covariances (S, 3, 3) and centroids (S, 3)."""
+    u, _, vt = np.linalg.svd(cov)
+    # reflection guard: flip the least significant axis when det(V U^T) < 0
+    vt[:, 2] *= np.where(np.linalg.det(np.matmul(u, vt)) < 0.0, -1.0, 1.0)[:, None]
+    rot = np.matmul(vt.transpose(0, 2, 1), u.transpose(0, 2, 1))
+    out = np.tile(np.eye(4), (len(cov), 1, 1))
+    out[:, :3, :3] = rot
+    out[:, :3, 3] = c_dst - np.einsum("sij,sj->si", rot, c_src)
+    return out
+
+
 def _rigid_fit_batch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Weighted Kabsch of S problems: src, dst (S, k, 3), weights (S, k) -> (S, 4, 4).
 
@@ -104,13 +116,7 @@ def _rigid_fit_batch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray) -> n
     c_src = np.matmul(w[:, None], src)[:, 0]  # BLAS: much faster than einsum here
     c_dst = np.matmul(w[:, None], dst)[:, 0]
     cov = np.matmul((src - c_src[:, None]).transpose(0, 2, 1) * w[:, None], dst - c_dst[:, None])
-    u, _, vt = np.linalg.svd(cov)
-    # reflection guard: flip the least significant axis when det(V U^T) < 0
-    vt[:, 2] *= np.where(np.linalg.det(np.matmul(u, vt)) < 0.0, -1.0, 1.0)[:, None]
-    rot = np.matmul(vt.transpose(0, 2, 1), u.transpose(0, 2, 1))
-    out = np.tile(np.eye(4), (len(src), 1, 1))
-    out[:, :3, :3] = rot
-    out[:, :3, 3] = c_dst - np.einsum("sij,sj->si", rot, c_src)
+    out = _kabsch(cov, c_src, c_dst)
     out[~valid] = np.eye(4)
     return out
 
@@ -122,14 +128,7 @@ def _rigid_fit_uniform(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     cov = np.matmul(src.transpose(0, 2, 1), dst) - src.shape[1] * (
         c_src[:, :, None] * c_dst[:, None, :]
     )
-    u, _, vt = np.linalg.svd(cov)
-    # reflection guard: flip the least significant axis when det(V U^T) < 0
-    vt[:, 2] *= np.where(np.linalg.det(np.matmul(u, vt)) < 0.0, -1.0, 1.0)[:, None]
-    rot = np.matmul(vt.transpose(0, 2, 1), u.transpose(0, 2, 1))
-    out = np.tile(np.eye(4), (len(src), 1, 1))
-    out[:, :3, :3] = rot
-    out[:, :3, 3] = c_dst - np.einsum("sij,sj->si", rot, c_src)
-    return out
+    return _kabsch(cov, c_src, c_dst)
 
 
 def _rigid_fit_masked(src: np.ndarray, dst: np.ndarray, mask: np.ndarray) -> np.ndarray:
