@@ -26,15 +26,6 @@ def _measures(c: PartCheck, scale: float) -> str:
     )
 
 
-def _placed_well(c: PartCheck, scale: float, config: PlusConfig) -> bool:
-    """Whether ``c`` passes the placement and registration checks (1 and 2)."""
-    return (
-        c.median <= config.tolerance * scale
-        and c.far_share <= config.max_far
-        and c.worst_earlier_far_share <= config.max_far_earlier
-    )
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("audit", help="pickle of benchmarks/reward_audit.py --save")
@@ -54,7 +45,7 @@ def main() -> None:
         for s, c in rows:
             if (s.reward > 0) != s.correct:
                 kind = "correct rejected" if s.correct else "wrong accepted"
-            elif not s.correct and _placed_well(c, s.scale, config):
+            elif not s.correct and c.placed_well(s.scale, config):
                 kind = "wrong rejected by the new-surface share alone"
             else:
                 continue

@@ -136,12 +136,7 @@ class GroundTruth:
         shape, less twice the farthest a correct part's centroid may be from its slot's
         (``centre`` times the tolerance); 0 for a shape with one slot. Two correct parts in
         different slots are never closer than this."""
-        centres = np.array(
-            [
-                t[:3, :3] @ c.centre + t[:3, 3]
-                for t, c in zip(self._targets, self.clouds, strict=True)
-            ]
-        )
+        centres = self._slot_centres[0]  # relative to the seed (identity first): same distances
         gaps = []
         for p in range(self.furniture.n_parts):
             mates = [q for q, c in enumerate(self.classes) if c == self.classes[p]]

@@ -52,15 +52,13 @@ class PointTree:
         compatibility and ignored (see the module docstring for threads)."""
         del workers
         pts = np.asarray(x, dtype=np.float64)
-        shape = pts.shape[:-1]
+        out = (*pts.shape[:-1], *(() if k == 1 else (k,)))
         flat = np.ascontiguousarray(pts.reshape(-1, self.m))
         if len(flat) == 0:
-            tail = () if k == 1 else (k,)
-            return np.empty((*shape, *tail)), np.empty((*shape, *tail), dtype=np.int64)
+            return np.empty(out), np.empty(out, dtype=np.int64)
         bound = None if np.isinf(distance_upper_bound) else float(distance_upper_bound)
         dist, index = self._tree.query(flat, k=k, distance_upper_bound=bound)
-        tail = () if k == 1 else (k,)
-        return dist.reshape(*shape, *tail), index.astype(np.int64).reshape(*shape, *tail)
+        return dist.reshape(out), index.astype(np.int64).reshape(out)
 
 
 Tree = PointTree | cKDTree

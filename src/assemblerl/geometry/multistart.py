@@ -150,8 +150,8 @@ class TargetIndex:
         Corner of voxel (0, 0, 0) of the lookup grid.
     spacing : float
         Voxel size, metres.
-    strides : (3,) int
-        Flat index of voxel (i, j, k) is ``strides @ (i, j, k)``; ``upper`` = shape - 1.
+    upper : (3,) int
+        Largest voxel index per axis (the grid's shape - 1).
     nearest : (V,) int
         Per voxel, index of a target point in the nearest occupied voxel (Euclidean
         distance transform): an approximate nearest neighbour in one array access.
@@ -162,7 +162,6 @@ class TargetIndex:
     origin: np.ndarray
     spacing: float
     upper: np.ndarray
-    strides: np.ndarray
     nearest: np.ndarray
 
     @classmethod
@@ -193,8 +192,7 @@ class TargetIndex:
         empty = np.ones(shape, dtype=bool)
         empty[cells] = False
         index = ndimage.distance_transform_edt(empty, return_distances=False, return_indices=True)
-        strides = np.array([shape[1] * shape[2], shape[2], 1])
-        return cls(pts, frames, origin, spacing, shape - 1, strides, rep[tuple(index)].ravel())
+        return cls(pts, frames, origin, spacing, shape - 1, rep[tuple(index)].ravel())
 
     def _voxels(self, query: np.ndarray) -> np.ndarray:
         cells = ((query - self.origin) * (1.0 / self.spacing)).astype(np.int64)

@@ -110,6 +110,18 @@ class PartCheck:
     """Share of the target points near the new part that only it explains (1 when
     no target point is near, or the score carries no target)."""
 
+    def placed_well(self, scale: float, config: PlusConfig) -> bool:
+        """Whether the step passes checks 1 (placement) and 2 (registration)."""
+        return (
+            self.median <= config.tolerance * scale
+            and self.far_share <= config.max_far
+            and self.worst_earlier_far_share <= config.max_far_earlier
+        )
+
+    def passes(self, scale: float, config: PlusConfig) -> bool:
+        """Whether the step passes all three checks (check 3: new surface)."""
+        return self.placed_well(scale, config) and self.gain_share >= config.min_gain
+
 
 def check_part(score: Score, part: int, scale: float, config: PlusConfig) -> PartCheck:
     """Measure ``part`` of ``score`` for the three checks (see the module docstring)."""
@@ -162,12 +174,6 @@ class AssembleRLPlusReward(Reward):
     def attach(self, ctx: StepContext) -> RewardResult:
         cfg = self.config
         assert ctx.score is not None and ctx.attached is not None
-        c = check_part(ctx.score, ctx.attached, ctx.scale, cfg)
-        ok = (
-            c.median <= cfg.tolerance * ctx.scale
-            and c.far_share <= cfg.max_far
-            and c.worst_earlier_far_share <= cfg.max_far_earlier
-            and c.gain_share >= cfg.min_gain
-        )
-        value = cfg.correct if ok else cfg.wrong
+        check = check_part(ctx.score, ctx.attached, ctx.scale, cfg)
+        value = cfg.correct if check.passes(ctx.scale, cfg) else cfg.wrong
         return RewardResult(value, False, {"reward_part_checks": value})
