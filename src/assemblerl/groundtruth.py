@@ -182,7 +182,7 @@ class GroundTruth:
         cap = self.config.cap * cloud.diagonal
         # the centroid term alone bounds every slot's error from below: slots are tried
         # nearest first and the rest skipped once none can beat the best (the same result
-        # as trying all, ties to the lowest slot index; ~80x faster on Liden)
+        # as trying all, ties to the lowest slot index)
         centre = relative_pose[:3, :3] @ cloud.centre + relative_pose[:3, 3]
         bounds = np.linalg.norm(self._slot_centres - centre, axis=2) / self.config.centre
         candidates = self.candidate_slots(part)

@@ -124,7 +124,7 @@ def _rigid_fit_batch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray) -> n
 def _rigid_fit_uniform(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """Unweighted Kabsch of S problems: src, dst (S, k, 3) -> (S, 4, 4)."""
     mean = np.full((1, src.shape[1]), 1.0 / src.shape[1])
-    c_src, c_dst = (mean @ src)[:, 0], (mean @ dst)[:, 0]  # ~15x faster than .mean(axis=1)
+    c_src, c_dst = (mean @ src)[:, 0], (mean @ dst)[:, 0]  # BLAS: far faster than .mean(axis=1)
     cov = np.matmul(src.transpose(0, 2, 1), dst) - src.shape[1] * (
         c_src[:, :, None] * c_dst[:, None, :]
     )
@@ -139,7 +139,7 @@ def _rigid_fit_masked(src: np.ndarray, dst: np.ndarray, mask: np.ndarray) -> np.
     if len(src) == 0:
         return out
     mean = np.full(len(src), 1.0 / len(src))
-    c_src, c_dst = mean @ src, mean @ dst  # BLAS: ~10x faster than .mean(axis=0)
+    c_src, c_dst = mean @ src, mean @ dst  # BLAS: far faster than .mean(axis=0)
     u, _, vt = np.linalg.svd(src.T @ dst - len(src) * np.outer(c_src, c_dst))
     if np.linalg.det(u @ vt) < 0.0:
         vt[2] = -vt[2]
