@@ -15,7 +15,12 @@ timed through ``AssemblyEnv.step``:
 * ``invalid``: an action that attaches nothing;
 * ``random``: steps per second of a uniformly random policy over the whole action space
   (valid and invalid), cache on, as in training;
-* ``peak``: the process's peak resident memory so far (``ru_maxrss``).
+* ``peak``: the process's peak resident memory so far (``ru_maxrss``);
+* ``floor``: what any exact implementation on these KD-tree queries must spend on the
+  step's score however few ICP iterations it makes: drawing P^t, one exact pass of P^t
+  to P^T at the final pose (the last ICP iteration's, which the measures reuse), and
+  the tree of P^t with the pass of P^T to it (incompleteness). ``x max`` is the Open3D
+  time over it: the largest speed-up an implementation on these queries could reach.
 
 Reference: the official implementation (Open3D ICP) measured on this machine, median ms
 per attaching step; ``x`` is its time over our uncached ``step`` median.
@@ -25,7 +30,7 @@ incorrectness <= n_th?) of ``official`` mode against the exact full-resolution r
 (``ScorerConfig(fast=None)``: plain ICP to Open3D's convergence on all points), and of
 ``robust`` mode against ``global`` mode, with the largest measure differences.
 
-Run: ``python benchmarks/env_step.py [--furniture lack] [--repeat 2] [--quick]``. The
+Run: ``python benchmarks/env_step.py [--furniture lack] [--repeat 2] [--quick] [--open3d]``. The
 machine is shared: timings are noisy, CPU time (``score``) less so.
 """
 
@@ -43,6 +48,8 @@ import numpy as np
 from assemblerl.assembly.actions import decode
 from assemblerl.assembly.state import AssemblyState
 from assemblerl.env.assembly_env import AssemblyEnv
+from assemblerl.geometry.measures import build_tree
+from assemblerl.geometry.transforms import transform_points
 from assemblerl.oracle import correct_sequences, split_actions
 from assemblerl.presets import SHORT_NAMES
 from assemblerl.reward.scoring import CloudScorer, Score, decisions
@@ -72,6 +79,7 @@ class Options:
     repeat: int
     random_steps: int
     modes: tuple[str, ...]
+    open3d: bool = False
 
 
 def _timed(fn: Callable[[], object]) -> tuple[float, float]:
@@ -106,7 +114,9 @@ def _sequences(env: AssemblyEnv, opts: Options) -> list[list[int]]:
 
 def time_steps(env: AssemblyEnv, sequences: list[list[int]], opts: Options) -> dict[str, list]:
     """Timings (seconds) of the audit steps of ``env`` (see the module docstring)."""
-    out: dict[str, list] = {"step": [], "score": [], "cached": [], "hit": []}
+    keys = ("step", "score", "cached", "hit", "floor", "open3d")
+    out: dict[str, list] = {k: [] for k in keys}
+    with_open3d = opts.open3d and env.scorer.config.registration == "official"
     rng = np.random.default_rng(1)
     for seq in sequences:
         for depth, action in enumerate(seq):
@@ -120,12 +130,50 @@ def time_steps(env: AssemblyEnv, sequences: list[list[int]], opts: Options) -> d
                     child = _child(env, a)
                     env.scorer.evict(child)
                     out["score"].append(_timed(lambda c=child: env.scorer.score(c))[1])
+                    out["floor"].append(floor(env.scorer, child))
+                    if with_open3d:
+                        out["open3d"].append(open3d_step(env.scorer, child))
                     env.scorer.evict(child)
                     out["step"].append(_timed(lambda a=a: env.step(a))[0])
                     _replay(env, seq[:depth])
                     out["cached"].append(_timed(lambda a=a: env.step(a))[0])
                     out["hit"].append(_timed(lambda c=child: env.scorer.score(c))[0])
     return out
+
+
+def floor(scorer: CloudScorer, state: AssemblyState) -> float:
+    """Wall seconds of the exact work any registration's score of ``state`` needs (see
+    the module docstring), at the pose the scorer's registration found."""
+    pose = scorer.score(state).transformation
+    start = time.perf_counter()
+    source = scorer.sample_partial(state)[0]
+    moved = transform_points(pose, source)
+    scorer.target_tree.query(moved, k=1)
+    build_tree(moved).query(scorer.target, k=1)
+    return time.perf_counter() - start
+
+
+def open3d_step(scorer: CloudScorer, state: AssemblyState) -> float:
+    """Wall seconds of Open3D's registration and measures of ``state``'s P^t (world
+    frame, started from the current pose, as the official code does)."""
+    import open3d as o3d  # optional: only with --open3d
+
+    reg = o3d.pipelines.registration
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scorer.sample_partial(state)[0]))
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array(scorer.target)))
+    start = time.perf_counter()
+    result = reg.registration_icp(
+        source,
+        target,
+        scorer.config.icp.max_correspondence_distance,
+        np.eye(4),
+        reg.TransformationEstimationPointToPoint(),
+        reg.ICPConvergenceCriteria(max_iteration=scorer.config.icp.max_iterations),
+    )
+    source.transform(result.transformation)
+    source.compute_point_cloud_distance(target)
+    target.compute_point_cloud_distance(source)
+    return time.perf_counter() - start
 
 
 def time_invalid(env: AssemblyEnv, n: int = 30) -> list[float]:
@@ -241,6 +289,7 @@ def run(short: str, opts: Options) -> tuple[list[str], list[str]]:
     name = SHORT_NAMES[short]
     rows, agree_rows = [], []
     ref_ms = REFERENCE_MS[short]
+    here = float("nan")  # Open3D on the same states (official pass), for every row
     for mode in opts.modes:
         env = _env(name, mode)
         sequences = _sequences(env, opts)
@@ -248,10 +297,13 @@ def run(short: str, opts: Options) -> tuple[list[str], list[str]]:
         invalid = time_invalid(env)
         rate = random_policy(env, opts.random_steps)
         step = _ms(t["step"])
+        here = _ms(t["open3d"]) if t["open3d"] else here
         rows.append(
             f"{short:<11}{env.preset.n_points:>6} {mode:<9}{step:8.1f}{_ms(t['step'], 90):7.1f}"
             f"{_ms(t['score']):8.1f}{_ms(t['cached']):8.2f}{1e6 * np.median(t['hit']):7.1f}"
             f"{_ms(invalid):8.2f}{rate:8.0f}{ref_ms:6d}{ref_ms / step:6.1f}{_peak_mb():7.0f}"
+            f"{_ms(t['floor']):7.1f}{ref_ms / _ms(t['floor']):7.1f}"
+            + (f"{here:9.1f}{here / step:7.1f}" if opts.open3d else "")
         )
         if mode in ("official", "robust"):
             cfg = env.scorer.config
@@ -278,6 +330,9 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=1, help="timings per audit step")
     parser.add_argument("--quick", action="store_true", help="1 order, 1 wrong action per state")
     parser.add_argument("--global", dest="with_global", action="store_true", help="time global")
+    parser.add_argument(
+        "--open3d", action="store_true", help="also time Open3D's ICP on the same states"
+    )
     args = parser.parse_args()
     modes = ("official", "robust", "global") if args.with_global else ("official", "robust")
     opts = Options(
@@ -286,7 +341,15 @@ def main() -> None:
         repeat=args.repeat,
         random_steps=60 if args.quick else 200,
         modes=modes,
+        open3d=args.open3d,
     )
+    if args.open3d:
+        try:
+            import open3d  # noqa: F401
+        except ImportError as err:
+            raise SystemExit(
+                f"--open3d needs Open3D: pip install open3d (and libusb-1.0-0 on Debian): {err}"
+            ) from err
     names = args.furniture or list(REFERENCE_MS)
     unknown = sorted(set(names) - set(REFERENCE_MS))
     if unknown:
@@ -294,10 +357,13 @@ def main() -> None:
     print(
         f"{'furniture':<11}{'pts':>6} {'mode':<9}{'step':>8}{'p90':>7}{'score':>8}"
         f"{'cached':>8}{'hit':>7}{'invalid':>8}{'rand/s':>8}{'o3d':>6}{'x':>6}{'peakMB':>7}"
+        f"{'floor':>7}{'x max':>7}"
+        + (f"{'o3d here':>9}{'x here':>7}" if args.open3d else "")
     )
     print(
         f"{'':<11}{'':>6} {'':<9}{'ms':>8}{'ms':>7}{'cpu ms':>8}{'ms':>8}{'us':>7}{'ms':>8}"
-        f"{'':>8}{'ms':>6}{'':>6}{'':>7}"
+        f"{'':>8}{'ms':>6}{'':>6}{'':>7}{'ms':>7}{'':>7}"
+        + (f"{'ms':>9}{'':>7}" if args.open3d else "")
     )
     all_agree = []
     for short in names:
