@@ -357,8 +357,7 @@ def main() -> None:
     print(
         f"{'furniture':<11}{'pts':>6} {'mode':<9}{'step':>8}{'p90':>7}{'score':>8}"
         f"{'cached':>8}{'hit':>7}{'invalid':>8}{'rand/s':>8}{'o3d':>6}{'x':>6}{'peakMB':>7}"
-        f"{'floor':>7}{'x max':>7}"
-        + (f"{'o3d here':>9}{'x here':>7}" if args.open3d else "")
+        f"{'floor':>7}{'x max':>7}" + (f"{'o3d here':>9}{'x here':>7}" if args.open3d else "")
     )
     print(
         f"{'':<11}{'':>6} {'':<9}{'ms':>8}{'ms':>7}{'cpu ms':>8}{'ms':>8}{'us':>7}{'ms':>8}"
