@@ -5,8 +5,9 @@ Prints per furniture and reward: the share of geometrically correct steps given 
 per-step incompleteness / incorrectness along the first correct order.
 
 Run: ``python benchmarks/reward_audit.py [--library ../shared/furniture/assemblerl]
-[--furniture lack] [--registration robust official] [--save audit.pkl]``; procedural
-names (``--furniture proc_table_s1 proc_chair_s0``) come from the built-in library.
+[--furniture lack] [--registration robust official] [--save audit.pkl] [--points 10000]``;
+procedural names (``--furniture proc_table_s1 proc_chair_s0``) come from the built-in
+library. ``--points`` replaces the presets' number of points of P^t and P^T.
 """
 
 from __future__ import annotations
@@ -32,6 +33,9 @@ def main() -> None:
     parser.add_argument("--orders", type=int, default=3)
     parser.add_argument("--wrong", type=int, default=8)
     parser.add_argument("--save", help="pickle every audited step (with scores) here")
+    parser.add_argument(
+        "--points", type=int, help="points of P^t and P^T instead of the presets' (all furniture)"
+    )
     args = parser.parse_args()
     rows, saved = [], {}
     print("| furniture | registration | reward | correct accepted | wrong rejected | s |")
@@ -46,6 +50,7 @@ def main() -> None:
                 None if is_procedural_name(name) else args.library,
                 n_orders=args.orders,
                 n_wrong=args.wrong,
+                **({} if args.points is None else {"n_points": args.points}),
             )
             seconds = time.perf_counter() - start
             saved[(name, mode)] = steps
