@@ -36,11 +36,12 @@ The result meets the reference's stopping rule at full resolution, like the refe
 same pose: point-to-point ICP creeps along flat valleys (a board sliding on its face)
 while the rmse changes by less than 1e-6 m per step, so both stop somewhere on them.
 The measures differ slightly: on correct steps of the audit sequences of
-``benchmarks/env_step.py`` (11 paper furniture) incompleteness by < 1e-4 m (6e-4 m on
-Mikael) and incorrectness by <= 36 points; ``tests/test_scoring.py`` checks 3e-4 m and
-max(5, 2%) points on the procedural table and Lack. Wrong steps, whose fit is poor and
-flat, differ more. Alg. 1's decisions agreed on 86 of 88 audit steps (the other two
-on Liden, one an incompleteness near tie); that benchmark prints the table.
+``benchmarks/env_step.py --quick`` (11 paper furniture, session 7) incompleteness by
+< 1e-4 m (3e-4 m on Liden) and incorrectness by <= 50 points (Tvunit);
+``tests/test_scoring.py`` checks 3e-4 m and max(5, 2%) points on the procedural table
+and Lack. Wrong steps, whose fit is poor and flat, differ more. Alg. 1's decisions
+agreed on 87 of 88 audit steps (the other on Liden, an incompleteness near tie); that
+benchmark prints the table.
 ``fast=None`` gives the reference's decisions exactly, at the reference's cost.
 
 Scores are memoised by a canonical key (the set of connections; in ``official`` mode
