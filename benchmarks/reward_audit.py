@@ -50,7 +50,7 @@ def main() -> None:
                 None if is_procedural_name(name) else args.library,
                 n_orders=args.orders,
                 n_wrong=args.wrong,
-                **({} if args.points is None else {"n_points": args.points}),
+                n_points=args.points,  # None: the presets'
             )
             seconds = time.perf_counter() - start
             saved[(name, mode)] = steps
