@@ -7,16 +7,39 @@ the new-surface share alone, as fractions of the furniture's size where they are
 lengths. This is how the constants of :class:`~assemblerl.reward.plus.PlusConfig` are
 checked against the audit.
 
+``--features`` instead asks whether other per-part measures would separate the steps
+the reward must tell apart: the correct steps and the wrong steps that pass checks 1
+and 2 (only check 3 can reject those). For every furniture and candidate measure it
+prints the range over each group and how many steps a single threshold must misjudge
+at best. The candidates (all from the registered clouds, no ground truth):
+
+* ``gain@c``: check 3's new-surface share with a cover radius of ``c`` x D;
+* ``nearest``: of the target points within check 3's cover of the new part, the share
+  whose nearest point of P^t is the new part's;
+* ``dratio``: over the same target points, mean distance to P^t over mean distance to
+  the other parts (both capped at the cover radius): how much the new part brings them
+  closer;
+* ``mratio``: the new part's median distance to P^T over the median of the other parts'
+  medians (is it placed worse than the assembly it joins?).
+
 Run: ``python benchmarks/reward_audit.py --registration robust --rewards assemblerl-plus
---save audit.pkl && python benchmarks/plus_checks.py audit.pkl``
+--save audit.pkl && python benchmarks/plus_checks.py audit.pkl [--features]``
 """
 
 from __future__ import annotations
 
 import argparse
 import pickle
+from dataclasses import dataclass, field
 
+import numpy as np
+
+from assemblerl.audit import AuditStep
+from assemblerl.geometry.measures import build_tree
 from assemblerl.reward.plus import PartCheck, PlusConfig, check_part
+
+GAIN_COVERS = (0.003, 0.005, 0.008, 0.015)
+"""Cover radii (fractions of D) of the ``gain@c`` candidates; 0.015 is check 3's."""
 
 
 def _measures(c: PartCheck, scale: float) -> str:
@@ -26,14 +49,121 @@ def _measures(c: PartCheck, scale: float) -> str:
     )
 
 
+def features(step: AuditStep, config: PlusConfig) -> dict[str, float]:
+    """The candidate measures of ``step``'s new part (see the module docstring)."""
+    score, scale = step.score, step.scale
+    assert score is not None and score.points is not None and score.target is not None
+    mine = score.labels == step.attached
+    points, target = score.points.astype(np.float64), score.target
+    if mine.all() or not mine.any():
+        return {}
+    to_mine = build_tree(points[mine]).query(target, k=1)[0]
+    to_others = build_tree(points[~mine]).query(target, k=1)[0]
+    to_all, nearest = build_tree(points).query(target, k=1)
+    out = {}
+    for cover in GAIN_COVERS:
+        near = to_mine < cover * scale
+        share = np.mean(to_others[near] >= cover * scale) if near.any() else 1.0
+        out[f"gain@{cover}"] = float(share)
+    radius = config.cover * scale
+    near = to_mine < radius
+    if near.any():
+        out["nearest"] = float(np.mean(mine[nearest[near]]))
+        capped_all = np.minimum(to_all[near], radius)
+        out["dratio"] = float(np.mean(capped_all) / np.mean(np.minimum(to_others[near], radius)))
+    others = [np.median(score.part_distances(int(q))) for q in np.unique(score.labels[~mine])]
+    median = np.median(score.part_distances(step.attached))
+    out["mratio"] = float(median / max(np.median(others), 1e-12))
+    return out
+
+
+def best_threshold(correct: list[float], wrong: list[float]) -> tuple[int, str]:
+    """Fewest steps misjudged by one threshold on a measure (either direction), and the
+    direction that achieves it ("correct >=" or "correct <=")."""
+    values = np.array([*correct, *wrong])
+    is_ok = np.array([True] * len(correct) + [False] * len(wrong))
+    best = (len(values), "")
+    for cut in np.unique(values):
+        for sign, label in ((1, "correct >="), (-1, "correct <=")):
+            accept = sign * values >= sign * cut
+            best = min(best, (int(np.sum(accept != is_ok)), label))
+    return best
+
+
+@dataclass
+class _Furniture:
+    """One furniture's steps for the candidate measures: the measures of the steps that
+    pass checks 1 and 2, by ground truth, and the counts of all its steps."""
+
+    correct: list[dict[str, float]] = field(default_factory=list)
+    wrong: list[dict[str, float]] = field(default_factory=list)
+    n_correct: int = 0
+    n_wrong: int = 0
+
+
+def _meets(f: _Furniture, key: str, cut: float, sign: int) -> bool:
+    """95/95 with check 3 replaced by ``sign * measure >= sign * cut``."""
+    accepted = sum(sign * m[key] >= sign * cut for m in f.correct if key in m)
+    passed_wrong = sum(sign * m[key] >= sign * cut for m in f.wrong if key in m)
+    ok = accepted >= 0.95 * f.n_correct
+    return ok and f.n_wrong - passed_wrong >= 0.95 * f.n_wrong
+
+
+def print_features(saved: dict, config: PlusConfig) -> None:
+    table: dict[str, _Furniture] = {}
+    for (name, mode), steps in saved.items():
+        f = table.setdefault(f"{name} ({mode})", _Furniture())
+        for s in steps:
+            if s.reward_name != "assemblerl-plus" or s.score is None or s.attached is None:
+                continue
+            f.n_correct += s.correct
+            f.n_wrong += not s.correct
+            if check_part(s.score, s.attached, s.scale, config).placed_well(s.scale, config):
+                (f.correct if s.correct else f.wrong).append(features(s, config))
+    keys = list(dict.fromkeys(k for f in table.values() for m in f.correct + f.wrong for k in m))
+    for name, f in table.items():
+        print(f"{name}: correct steps vs wrong steps passing checks 1-2")
+        for key in keys:
+            ok = [m[key] for m in f.correct if key in m]
+            bad = [m[key] for m in f.wrong if key in m]
+            if not ok or not bad:
+                print(f"  {key:10s} correct {len(ok)}, wrong {len(bad)}: nothing to separate")
+                continue
+            errors, label = best_threshold(ok, bad)
+            print(
+                f"  {key:10s} correct {min(ok):.2f}-{max(ok):.2f} (n={len(ok)}), "
+                f"wrong {min(bad):.2f}-{max(bad):.2f} (n={len(bad)}); "
+                f"one threshold misjudges >= {errors} ({label})"
+            )
+    print("one threshold for all furniture, in place of check 3: most furniture meeting 95/95")
+    for key in keys:
+        values = np.unique(
+            [m[key] for f in table.values() for m in f.correct + f.wrong if key in m]
+        )
+        best = max(
+            (sum(_meets(f, key, cut, sign) for f in table.values()), cut, sign)
+            for cut in values
+            for sign in (1, -1)
+        )
+        count, cut, sign = best
+        print(
+            f"  {key:10s} {count} of {len(table)} with correct {'>=' if sign > 0 else '<='} "
+            f"{cut:.3f}"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("audit", help="pickle of benchmarks/reward_audit.py --save")
     parser.add_argument("--lowest", type=int, default=3, help="lowest gains shown")
+    parser.add_argument("--features", action="store_true", help="candidate measures instead")
     args = parser.parse_args()
     with open(args.audit, "rb") as fh:
         saved = pickle.load(fh)
     config = PlusConfig()
+    if args.features:
+        print_features(saved, config)
+        return
     for (name, mode), steps in saved.items():
         rows = [
             (s, check_part(s.score, s.attached, s.scale, config))
