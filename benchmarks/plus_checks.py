@@ -8,10 +8,12 @@ lengths. This is how the constants of :class:`~assemblerl.reward.plus.PlusConfig
 checked against the audit.
 
 ``--features`` instead asks whether other per-part measures would separate the steps
-the reward must tell apart: the correct steps and the wrong steps that pass checks 1
-and 2 (only check 3 can reject those). For every furniture and candidate measure it
-prints the range over each group and how many steps a single threshold must misjudge
-at best. The candidates (all from the registered clouds, no ground truth):
+the reward must tell apart: the correct and the wrong steps that pass checks 1 and 2
+(only check 3 can reject those). For every furniture and candidate measure it prints
+the range over each group and how many steps a single threshold must misjudge at best;
+then, per measure, the one threshold for all furniture in place of check 3 that brings
+the most furniture to 95/95 (steps that fail checks 1 or 2 count as rejected). The
+candidates (all from the registered clouds, no ground truth):
 
 * ``gain@c``: check 3's new-surface share with a cover radius of ``c`` x D;
 * ``nearest``: of the target points within check 3's cover of the new part, the share
@@ -122,7 +124,7 @@ def print_features(saved: dict, config: PlusConfig) -> None:
                 (f.correct if s.correct else f.wrong).append(features(s, config))
     keys = list(dict.fromkeys(k for f in table.values() for m in f.correct + f.wrong for k in m))
     for name, f in table.items():
-        print(f"{name}: correct steps vs wrong steps passing checks 1-2")
+        print(f"{name}: correct vs wrong steps, of those passing checks 1-2")
         for key in keys:
             ok = [m[key] for m in f.correct if key in m]
             bad = [m[key] for m in f.wrong if key in m]
