@@ -246,17 +246,40 @@ def plus_check(s, part, scale):
     return check_part(s, part, scale, PlusConfig())
 
 
+PLUS_AUDIT = {
+    "agne": (6, 6, 16, 16),
+    "bernhard": (4, 4, 16, 16),
+    "bertil": (12, 12, 32, 32),
+    "ivar_chair": (12, 12, 30, 32),
+    "mikael": (9, 9, 24, 24),
+    "ivar_shelf": (15, 15, 39, 40),
+    "liden": (24, 30, 77, 80),
+    "swivel": (2, 2, 16, 16),
+    "klubbo": (12, 12, 31, 32),
+    "lack": (12, 12, 32, 32),
+    "tvunit": (12, 12, 32, 32),
+}
+"""The README's audit table for ``assemblerl-plus`` with robust registration (correct
+accepted, correct, wrong rejected, wrong): ``python benchmarks/reward_audit.py
+--registration robust --rewards assemblerl-plus``."""
+PLUS_AUDIT_MISSES = {"ivar_chair", "liden"}
+"""Where the goal of issue 3 (95 % / 95 %) is not met (see the README)."""
+
+
 @needs_shared
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["mikael", "swivel"])
-def test_plus_meets_the_audit_goal(name):
-    """Audit (benchmarks/reward_audit.py, robust registration): >= 95% of the correct
-    steps rewarded and >= 95% of the wrong ones rejected. Mikael missed it through the
-    registration (correct steps in a wrong minimum), Swivel through parts lying flat
-    on the target where another part is (overlap without new surface)."""
+@pytest.mark.parametrize("name", list(PLUS_AUDIT))
+def test_plus_audit(name):
+    """The audit of ``assemblerl-plus`` (robust registration) gives the README's counts,
+    and they meet the goal of >= 95 % of the correct steps rewarded and >= 95 % of the
+    wrong ones rejected on every furniture but the two known misses. (Mikael once missed
+    it through the registration, correct steps in a wrong minimum; Swivel through parts
+    lying flat on the target where another part is.)"""
     from assemblerl.audit import audit_furniture, summarize
 
     steps = audit_furniture(name, ["assemblerl-plus"], "robust", PAPER)
     (summary,) = summarize(name, "robust", steps)
-    assert summary.accepted_share >= 0.95, summary
-    assert summary.rejected_share >= 0.95, summary
+    counts = (summary.accepted, summary.n_correct, summary.rejected, summary.n_wrong)
+    assert counts == PLUS_AUDIT[name], summary
+    meets = summary.accepted_share >= 0.95 and summary.rejected_share >= 0.95
+    assert meets == (name not in PLUS_AUDIT_MISSES), summary
