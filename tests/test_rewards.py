@@ -247,41 +247,60 @@ def plus_check(s, part, scale):
 
 
 AUDIT = {
-    "agne": ((6, 6, 16, 16), (6, 6, 16, 16)),
-    "bernhard": ((4, 4, 16, 16), (4, 4, 16, 16)),
-    "bertil": ((1, 12, 32, 32), (12, 12, 32, 32)),
-    "ivar_chair": ((12, 12, 30, 32), (12, 12, 30, 32)),
-    "mikael": ((0, 9, 24, 24), (9, 9, 24, 24)),
-    "ivar_shelf": ((5, 15, 40, 40), (15, 15, 39, 40)),
-    "liden": ((2, 5, 16, 16), (24, 30, 77, 80)),
-    "swivel": ((2, 2, 16, 16), (2, 2, 16, 16)),
-    "klubbo": ((9, 12, 29, 32), (12, 12, 31, 32)),
-    "lack": ((8, 12, 32, 32), (12, 12, 32, 32)),
-    "tvunit": ((3, 12, 32, 32), (12, 12, 32, 32)),
+    "robust": {
+        "agne": ((6, 6, 16, 16), (6, 6, 16, 16)),
+        "bernhard": ((4, 4, 16, 16), (4, 4, 16, 16)),
+        "bertil": ((1, 12, 32, 32), (12, 12, 32, 32)),
+        "ivar_chair": ((12, 12, 30, 32), (12, 12, 30, 32)),
+        "mikael": ((0, 9, 24, 24), (9, 9, 24, 24)),
+        "ivar_shelf": ((5, 15, 40, 40), (15, 15, 39, 40)),
+        "liden": ((2, 5, 16, 16), (24, 30, 77, 80)),
+        "swivel": ((2, 2, 16, 16), (2, 2, 16, 16)),
+        "klubbo": ((9, 12, 29, 32), (12, 12, 31, 32)),
+        "lack": ((8, 12, 32, 32), (12, 12, 32, 32)),
+        "tvunit": ((3, 12, 32, 32), (12, 12, 32, 32)),
+    },
+    "official": {
+        "agne": ((6, 6, 16, 16), (6, 6, 16, 16)),
+        "bernhard": ((4, 4, 16, 16), (4, 4, 16, 16)),
+        "bertil": ((2, 12, 32, 32), (12, 12, 32, 32)),
+        "ivar_chair": ((12, 12, 32, 32), (12, 12, 32, 32)),
+        "mikael": ((0, 9, 24, 24), (9, 9, 24, 24)),
+        "ivar_shelf": ((5, 15, 40, 40), (5, 15, 39, 40)),
+        "liden": ((5, 17, 55, 56), (5, 30, 80, 80)),
+        "swivel": ((2, 2, 16, 16), (2, 2, 16, 16)),
+        "klubbo": ((9, 12, 30, 32), (10, 12, 31, 32)),
+        "lack": ((8, 9, 32, 32), (8, 12, 32, 32)),
+        "tvunit": ((0, 12, 32, 32), (5, 12, 32, 32)),
+    },
 }
-"""The README's audit table, robust registration: for the paper's reward and for
-``assemblerl-plus``, (correct accepted, correct, wrong rejected, wrong); ``python
-benchmarks/reward_audit.py --registration robust --rewards assemblerl assemblerl-plus``."""
-PLUS_AUDIT_MISSES = {"ivar_chair", "liden"}
-"""Where ``assemblerl-plus`` misses the goal of issue 3 (95 % / 95 %; see the README)."""
+"""The reward audit behind the README's tables and figures: per registration mode and
+furniture, for the paper's reward and for ``assemblerl-plus``, (correct accepted,
+correct, wrong rejected, wrong); ``python benchmarks/reward_audit.py --registration robust
+official --rewards assemblerl assemblerl-plus``."""
+PLUS_AUDIT_MEETS = {
+    "robust": set(AUDIT["robust"]) - {"ivar_chair", "liden"},
+    "official": {"agne", "bernhard", "bertil", "ivar_chair", "mikael", "swivel"},
+}
+"""Where ``assemblerl-plus`` meets the goal of issue 3 (95 % / 95 %; see the README)."""
 
 
 @needs_shared
 @pytest.mark.slow
-@pytest.mark.parametrize("name", list(AUDIT))
-def test_audit_table(name):
-    """The reward audit (robust registration) gives the README's counts for both
-    rewards, and ``assemblerl-plus`` meets the goal of >= 95 % of the correct steps
-    rewarded and >= 95 % of the wrong ones rejected on every furniture but the two known
-    misses. (Mikael once missed it through the registration, correct steps in a wrong
-    minimum; Swivel through parts lying flat on the target where another part is.)"""
+@pytest.mark.parametrize(("mode", "name"), [(mode, name) for mode in AUDIT for name in AUDIT[mode]])
+def test_audit_table(mode, name):
+    """The reward audit gives the README's counts for both rewards, and
+    ``assemblerl-plus`` with robust registration meets the goal of >= 95 % of the correct
+    steps rewarded and >= 95 % of the wrong ones rejected on every furniture but the two
+    known misses. (Mikael once missed it through the registration, correct steps in a
+    wrong minimum; Swivel through parts lying flat on the target where another part is.)"""
     from assemblerl.audit import audit_furniture, summarize
 
-    steps = audit_furniture(name, ["assemblerl", "assemblerl-plus"], "robust", PAPER)
-    paper, plus = summarize(name, "robust", steps)
+    steps = audit_furniture(name, ["assemblerl", "assemblerl-plus"], mode, PAPER)
+    paper, plus = summarize(name, mode, steps)
     assert (paper.reward_name, plus.reward_name) == ("assemblerl", "assemblerl-plus")
-    for summary, expected in zip((paper, plus), AUDIT[name], strict=True):
+    for summary, expected in zip((paper, plus), AUDIT[mode][name], strict=True):
         counts = (summary.accepted, summary.n_correct, summary.rejected, summary.n_wrong)
         assert counts == expected, summary
     meets = plus.accepted_share >= 0.95 and plus.rejected_share >= 0.95
-    assert meets == (name not in PLUS_AUDIT_MISSES), plus
+    assert meets == (name in PLUS_AUDIT_MEETS[mode]), plus
