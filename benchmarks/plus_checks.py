@@ -36,9 +36,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from assemblerl.audit import AuditStep
+from assemblerl.audit import AuditStep, AuditSummary
 from assemblerl.geometry.measures import build_tree
-from assemblerl.reward.plus import PartCheck, PlusConfig, check_part
+from assemblerl.reward.plus import PartCheck, PlusConfig, check_part, new_surface_share
 
 GAIN_COVERS = (0.003, 0.005, 0.008, 0.015)
 """Cover radii (fractions of D) of the ``gain@c`` candidates; 0.015 is check 3's."""
@@ -59,19 +59,19 @@ def features(step: AuditStep, config: PlusConfig) -> dict[str, float]:
     points, target = score.points.astype(np.float64), score.target
     if mine.all() or not mine.any():
         return {}
+    others = build_tree(points[~mine])
+    out = {
+        f"gain@{cover}": new_surface_share(points[mine], others, target, cover * scale)
+        for cover in GAIN_COVERS
+    }
     to_mine = build_tree(points[mine]).query(target, k=1)[0]
-    to_others = build_tree(points[~mine]).query(target, k=1)[0]
-    to_all, nearest = build_tree(points).query(target, k=1)
-    out = {}
-    for cover in GAIN_COVERS:
-        near = to_mine < cover * scale
-        share = np.mean(to_others[near] >= cover * scale) if near.any() else 1.0
-        out[f"gain@{cover}"] = float(share)
+    to_others = others.query(target, k=1)[0]
     radius = config.cover * scale
     near = to_mine < radius
     if near.any():
-        out["nearest"] = float(np.mean(mine[nearest[near]]))
-        capped_all = np.minimum(to_all[near], radius)
+        # the nearest point of P^t is the new part's where it is nearer than the others'
+        out["nearest"] = float(np.mean(to_mine[near] < to_others[near]))
+        capped_all = np.minimum(np.minimum(to_mine[near], to_others[near]), radius)
         out["dratio"] = float(np.mean(capped_all) / np.mean(np.minimum(to_others[near], radius)))
     others = [np.median(score.part_distances(int(q))) for q in np.unique(score.labels[~mine])]
     median = np.median(score.part_distances(step.attached))
@@ -104,11 +104,11 @@ class _Furniture:
 
 
 def _meets(f: _Furniture, key: str, cut: float, sign: int) -> bool:
-    """95/95 with check 3 replaced by ``sign * measure >= sign * cut``."""
+    """The audit goal (95/95) with check 3 replaced by ``sign * measure >= sign * cut``."""
     accepted = sum(sign * m[key] >= sign * cut for m in f.correct if key in m)
     passed_wrong = sum(sign * m[key] >= sign * cut for m in f.wrong if key in m)
-    ok = accepted >= 0.95 * f.n_correct
-    return ok and f.n_wrong - passed_wrong >= 0.95 * f.n_wrong
+    summary = AuditSummary("", "", "", f.n_correct, accepted, f.n_wrong, f.n_wrong - passed_wrong)
+    return summary.meets_goal
 
 
 def print_features(saved: dict, config: PlusConfig) -> None:

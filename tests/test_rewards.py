@@ -302,5 +302,4 @@ def test_audit_table(mode, name):
     for summary, expected in zip((paper, plus), AUDIT[mode][name], strict=True):
         counts = (summary.accepted, summary.n_correct, summary.rejected, summary.n_wrong)
         assert counts == expected, summary
-    meets = plus.accepted_share >= 0.95 and plus.rejected_share >= 0.95
-    assert meets == (name in PLUS_AUDIT_MEETS[mode]), plus
+    assert plus.meets_goal == (name in PLUS_AUDIT_MEETS[mode]), plus

@@ -47,6 +47,10 @@ class AuditStep:
         return (self.reward > 0) == self.correct
 
 
+GOAL_SHARE = 0.95
+"""Share of correct steps to reward and of wrong steps to reject (issue 3)."""
+
+
 @dataclass(frozen=True)
 class AuditSummary:
     furniture: str
@@ -64,6 +68,12 @@ class AuditSummary:
     @property
     def rejected_share(self) -> float:
         return self.rejected / self.n_wrong if self.n_wrong else float("nan")
+
+    @property
+    def meets_goal(self) -> bool:
+        """Issue 3's goal: at least ``GOAL_SHARE`` of the correct steps rewarded and of
+        the wrong ones rejected."""
+        return self.accepted_share >= GOAL_SHARE and self.rejected_share >= GOAL_SHARE
 
 
 def _play(env: AssemblyEnv, actions: Sequence[int]) -> list[tuple[float, dict]]:

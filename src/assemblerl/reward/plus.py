@@ -138,7 +138,9 @@ def check_part(score: Score, part: int, scale: float, config: PlusConfig) -> Par
     others = score.points[~mine]
     gain = 1.0
     if len(others) and score.target is not None:
-        gain = _gain(score.points[mine], build_tree(others), score.target, config.cover * scale)
+        gain = new_surface_share(
+            score.points[mine], build_tree(others), score.target, config.cover * scale
+        )
     return PartCheck(
         median=float(np.median(dist)),
         far_share=float(np.mean(dist > far)),
@@ -147,7 +149,7 @@ def check_part(score: Score, part: int, scale: float, config: PlusConfig) -> Par
     )
 
 
-def _gain(part: np.ndarray, others: Tree, target: np.ndarray, radius: float) -> float:
+def new_surface_share(part: np.ndarray, others: Tree, target: np.ndarray, radius: float) -> float:
     """Share of the target points within ``radius`` of ``part`` (k, 3) that are farther
     than ``radius`` from every point of ``others`` (1 when none is near ``part``)."""
     box = np.all(
