@@ -73,9 +73,11 @@ def features(step: AuditStep, config: PlusConfig) -> dict[str, float]:
         out["nearest"] = float(np.mean(to_mine[near] < to_others[near]))
         capped_all = np.minimum(np.minimum(to_mine[near], to_others[near]), radius)
         out["dratio"] = float(np.mean(capped_all) / np.mean(np.minimum(to_others[near], radius)))
-    others = [np.median(score.part_distances(int(q))) for q in np.unique(score.labels[~mine])]
+    other_medians = [
+        np.median(score.part_distances(int(q))) for q in np.unique(score.labels[~mine])
+    ]
     median = np.median(score.part_distances(step.attached))
-    out["mratio"] = float(median / max(np.median(others), 1e-12))
+    out["mratio"] = float(median / max(np.median(other_medians), 1e-12))
     return out
 
 
