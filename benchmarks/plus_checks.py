@@ -22,7 +22,12 @@ candidates (all from the registered clouds, no ground truth):
   the other parts (both capped at the cover radius): how much the new part brings them
   closer;
 * ``mratio``: the new part's median distance to P^T over the median of the other parts'
-  medians (is it placed worse than the assembly it joins?).
+  medians (is it placed worse than the assembly it joins?);
+* ``refined``: the new part's median distance to P^T (over D) after a rigid ICP of its
+  points alone onto P^T (pairs within check 1's far distance, at most
+  ``REFINE_ITERATIONS`` steps): the site frames leave correct parts up to ~2 cm off
+  their targets, so does a small motion of its own bring the part onto the target
+  surface, and a wrong one not?
 
 Run: ``python benchmarks/reward_audit.py --registration robust --rewards assemblerl-plus
 --save audit.pkl && python benchmarks/plus_checks.py audit.pkl [--features]``
@@ -37,11 +42,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from assemblerl.audit import AuditStep, AuditSummary
+from assemblerl.geometry.icp import ICPConfig, icp
 from assemblerl.geometry.measures import build_tree
+from assemblerl.geometry.transforms import transform_points
 from assemblerl.reward.plus import PartCheck, PlusConfig, check_part, new_surface_share
 
 GAIN_COVERS = (0.003, 0.005, 0.008, 0.015)
 """Cover radii (fractions of D) of the ``gain@c`` candidates; 0.015 is check 3's."""
+REFINE_ITERATIONS = 60
+"""At most this many ICP steps of the ``refined`` candidate's per-part refinement."""
 
 
 def _measures(c: PartCheck, scale: float) -> str:
@@ -78,6 +87,14 @@ def features(step: AuditStep, config: PlusConfig) -> dict[str, float]:
     ]
     median = np.median(score.part_distances(step.attached))
     out["mratio"] = float(median / max(np.median(other_medians), 1e-12))
+    target_tree = build_tree(target)
+    refine = ICPConfig(
+        max_iterations=REFINE_ITERATIONS, max_correspondence_distance=config.far * scale
+    )
+    moved = transform_points(
+        icp(points[mine], target_tree, target, refine).transformation, points[mine]
+    )
+    out["refined"] = float(np.median(target_tree.query(moved, k=1)[0])) / scale
     return out
 
 
@@ -135,8 +152,8 @@ def print_features(saved: dict, config: PlusConfig) -> None:
                 continue
             errors, label = best_threshold(ok, bad)
             print(
-                f"  {key:10s} correct {min(ok):.2f}-{max(ok):.2f} (n={len(ok)}), "
-                f"wrong {min(bad):.2f}-{max(bad):.2f} (n={len(bad)}); "
+                f"  {key:10s} correct {min(ok):.4f}-{max(ok):.4f} (n={len(ok)}), "
+                f"wrong {min(bad):.4f}-{max(bad):.4f} (n={len(bad)}); "
                 f"one threshold misjudges >= {errors} ({label})"
             )
     print("one threshold for all furniture, in place of check 3: most furniture meeting 95/95")

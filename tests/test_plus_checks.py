@@ -57,6 +57,20 @@ def test_features_of_a_new_board_and_of_a_duplicate(plus_checks):
     assert dup["dratio"] == pytest.approx(1.0)
 
 
+def test_refined_median_undoes_a_small_offset_only(plus_checks):
+    left, right = _board(0.0), _board(1.0)
+    target = np.vstack([left, right])
+    config = PlusConfig()  # D = 1 m here: pairs within 3 cm take part in the refinement
+    lifted = right + np.array([0.004, 0.003, 0.005])  # a correct part the site frames left 7 mm off
+    near = plus_checks.features(_step(left, lifted, target, True), config)
+    assert near["refined"] < 1e-4  # back on its target (float32 points)
+    # a board 25 cm away on the far side of the gap: no target point within the far
+    # distance of most of it, so the refinement cannot bring it onto the target
+    moved = right - np.array([0.25, 0.0, 0.0])
+    away = plus_checks.features(_step(left, moved, target, False), config)
+    assert away["refined"] > 0.1
+
+
 def test_best_threshold(plus_checks):
     assert plus_checks.best_threshold([0.9, 0.8], [0.1, 0.2]) == (0, "correct >=")
     assert plus_checks.best_threshold([0.1, 0.2], [0.9, 0.8]) == (0, "correct <=")
