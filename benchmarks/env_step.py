@@ -25,6 +25,12 @@ timed through ``AssemblyEnv.step``:
 Reference: the official implementation (Open3D ICP) measured on this machine, median ms
 per attaching step; ``x`` is its time over our uncached ``step`` median.
 
+With ``--open3d`` (needs Open3D): ``o3d here``, the official code's reward computation
+(:func:`open3d_step`: mesh union, sampling, ICP and distances with Open3D) timed on the
+same states in the same run, interleaved with ours, because this shared machine's speed
+changes by up to 2x between sessions; ``o3d smp``, its mesh union and sampling alone;
+``x here``, ``o3d here`` over our uncached ``step`` median.
+
 Agreement: on the same audit states, the decisions of Alg. 1 (incompleteness decreased?
 incorrectness <= n_th?) of ``official`` mode against the exact full-resolution reference
 (``ScorerConfig(fast=None)``: plain ICP to Open3D's convergence on all points), and of
@@ -37,6 +43,7 @@ machine is shared: timings are noisy, CPU time (``score``) less so.
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import resource
 import time
@@ -48,6 +55,7 @@ import numpy as np
 from assemblerl.assembly.actions import decode
 from assemblerl.assembly.state import AssemblyState
 from assemblerl.env.assembly_env import AssemblyEnv
+from assemblerl.furniture.model import Furniture
 from assemblerl.geometry.measures import build_tree
 from assemblerl.geometry.transforms import transform_points
 from assemblerl.oracle import correct_sequences, split_actions
@@ -114,7 +122,7 @@ def _sequences(env: AssemblyEnv, opts: Options) -> list[list[int]]:
 
 def time_steps(env: AssemblyEnv, sequences: list[list[int]], opts: Options) -> dict[str, list]:
     """Timings (seconds) of the audit steps of ``env`` (see the module docstring)."""
-    keys = ("step", "score", "cached", "hit", "floor", "open3d")
+    keys = ("step", "score", "cached", "hit", "floor", "open3d", "open3d_sampling")
     out: dict[str, list] = {k: [] for k in keys}
     with_open3d = opts.open3d and env.scorer.config.registration == "official"
     rng = np.random.default_rng(1)
@@ -132,7 +140,9 @@ def time_steps(env: AssemblyEnv, sequences: list[list[int]], opts: Options) -> d
                     out["score"].append(_timed(lambda c=child: env.scorer.score(c))[1])
                     out["floor"].append(floor(env.scorer, child))
                     if with_open3d:
-                        out["open3d"].append(open3d_step(env.scorer, child))
+                        whole, sampling = open3d_step(env.scorer, child)
+                        out["open3d"].append(whole)
+                        out["open3d_sampling"].append(sampling)
                     env.scorer.evict(child)
                     out["step"].append(_timed(lambda a=a: env.step(a))[0])
                     _replay(env, seq[:depth])
@@ -153,15 +163,44 @@ def floor(scorer: CloudScorer, state: AssemblyState) -> float:
     return time.perf_counter() - start
 
 
-def open3d_step(scorer: CloudScorer, state: AssemblyState) -> float:
-    """Wall seconds of Open3D's registration and measures of ``state``'s P^t (world
-    frame, started from the current pose, as the official code does)."""
+_OPEN3D_MESHES: dict[int, list] = {}
+"""Open3D meshes of every part of a furniture (part frames), by ``id`` of the furniture."""
+
+
+def _open3d_meshes(furniture: Furniture) -> list:
+    import open3d as o3d  # optional: only with --open3d
+
+    key = id(furniture)
+    if key not in _OPEN3D_MESHES:
+        _OPEN3D_MESHES[key] = [
+            o3d.geometry.TriangleMesh(
+                o3d.utility.Vector3dVector(np.array(p.mesh.vertices, dtype=np.float64)),
+                o3d.utility.Vector3iVector(np.array(p.mesh.faces, dtype=np.int32)),
+            )
+            for p in furniture.parts
+        ]
+    return _OPEN3D_MESHES[key]
+
+
+def open3d_step(scorer: CloudScorer, state: AssemblyState) -> tuple[float, float]:
+    """Wall seconds of the official code's reward computation of ``state`` with Open3D,
+    and of its sampling alone. As the official code does it: copy every part's mesh in
+    the seed's component, move it to its current pose and add it to one mesh, sample
+    ``n_points`` from that mesh (``sample_points_uniformly``), register the cloud onto
+    P^T from the current pose (``registration_icp``, 5 m, at most 2000 iterations), then
+    the two ``compute_point_cloud_distance`` passes. Built on Open3D's API here, not
+    copied from the official code."""
     import open3d as o3d  # optional: only with --open3d
 
     reg = o3d.pipelines.registration
-    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scorer.sample_partial(state)[0]))
+    meshes = _open3d_meshes(scorer.furniture)
     target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array(scorer.target)))
     start = time.perf_counter()
+    union = o3d.geometry.TriangleMesh()
+    for part in state.assembled_parts:
+        union += copy.deepcopy(meshes[part]).transform(np.array(state.poses[part]))
+    source = union.sample_points_uniformly(scorer.config.n_points)
+    sampled = time.perf_counter()
     result = reg.registration_icp(
         source,
         target,
@@ -173,7 +212,7 @@ def open3d_step(scorer: CloudScorer, state: AssemblyState) -> float:
     source.transform(result.transformation)
     source.compute_point_cloud_distance(target)
     target.compute_point_cloud_distance(source)
-    return time.perf_counter() - start
+    return time.perf_counter() - start, sampled - start
 
 
 def time_invalid(env: AssemblyEnv, n: int = 30) -> list[float]:
@@ -289,7 +328,7 @@ def run(short: str, opts: Options) -> tuple[list[str], list[str]]:
     name = SHORT_NAMES[short]
     rows, agree_rows = [], []
     ref_ms = REFERENCE_MS[short]
-    here = float("nan")  # Open3D on the same states (official pass), for every row
+    here = here_sampling = float("nan")  # Open3D on the same states (official pass)
     for mode in opts.modes:
         env = _env(name, mode)
         sequences = _sequences(env, opts)
@@ -297,13 +336,14 @@ def run(short: str, opts: Options) -> tuple[list[str], list[str]]:
         invalid = time_invalid(env)
         rate = random_policy(env, opts.random_steps)
         step = _ms(t["step"])
-        here = _ms(t["open3d"]) if t["open3d"] else here
+        if t["open3d"]:
+            here, here_sampling = _ms(t["open3d"]), _ms(t["open3d_sampling"])
         rows.append(
             f"{short:<11}{env.preset.n_points:>6} {mode:<9}{step:8.1f}{_ms(t['step'], 90):7.1f}"
             f"{_ms(t['score']):8.1f}{_ms(t['cached']):8.2f}{1e6 * np.median(t['hit']):7.1f}"
             f"{_ms(invalid):8.2f}{rate:8.0f}{ref_ms:6d}{ref_ms / step:6.1f}{_peak_mb():7.0f}"
             f"{_ms(t['floor']):7.1f}{ref_ms / _ms(t['floor']):7.1f}"
-            + (f"{here:9.1f}{here / step:7.1f}" if opts.open3d else "")
+            + (f"{here:9.1f}{here_sampling:8.1f}{here / step:7.1f}" if opts.open3d else "")
         )
         if mode in ("official", "robust"):
             cfg = env.scorer.config
@@ -331,7 +371,9 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="1 order, 1 wrong action per state")
     parser.add_argument("--global", dest="with_global", action="store_true", help="time global")
     parser.add_argument(
-        "--open3d", action="store_true", help="also time Open3D's ICP on the same states"
+        "--open3d",
+        action="store_true",
+        help="also time the official code's reward step (Open3D) on the same states",
     )
     args = parser.parse_args()
     modes = ("official", "robust", "global") if args.with_global else ("official", "robust")
@@ -357,12 +399,13 @@ def main() -> None:
     print(
         f"{'furniture':<11}{'pts':>6} {'mode':<9}{'step':>8}{'p90':>7}{'score':>8}"
         f"{'cached':>8}{'hit':>7}{'invalid':>8}{'rand/s':>8}{'o3d':>6}{'x':>6}{'peakMB':>7}"
-        f"{'floor':>7}{'x max':>7}" + (f"{'o3d here':>9}{'x here':>7}" if args.open3d else "")
+        f"{'floor':>7}{'x max':>7}"
+        + (f"{'o3d here':>9}{'o3d smp':>8}{'x here':>7}" if args.open3d else "")
     )
     print(
         f"{'':<11}{'':>6} {'':<9}{'ms':>8}{'ms':>7}{'cpu ms':>8}{'ms':>8}{'us':>7}{'ms':>8}"
         f"{'':>8}{'ms':>6}{'':>6}{'':>7}{'ms':>7}{'':>7}"
-        + (f"{'ms':>9}{'':>7}" if args.open3d else "")
+        + (f"{'ms':>9}{'ms':>8}{'':>7}" if args.open3d else "")
     )
     all_agree = []
     for short in names:
