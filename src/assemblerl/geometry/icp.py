@@ -27,6 +27,21 @@ from assemblerl.geometry.kdtree import Tree
 from assemblerl.geometry.measures import check_points, check_tree
 from assemblerl.geometry.nearest import CachedNearest
 
+BACKENDS = ("auto", "numpy", "numba")
+"""Names of :attr:`ICPConfig.backend`."""
+
+
+def resolve_backend(name: str) -> str:
+    """``"numpy"`` or ``"numba"`` for a backend name (``"auto"``: numba when it can be
+    imported). Asking for numba where it is missing raises ``RuntimeError``."""
+    from assemblerl.geometry import compiled  # deferred: it imports this module
+
+    if name == "auto":
+        return "numba" if compiled.available() else "numpy"
+    if name == "numba" and not compiled.available():
+        raise RuntimeError("ICP backend 'numba' needs numba: pip install numba")
+    return name
+
 
 @dataclass(frozen=True)
 class ICPConfig:
@@ -52,12 +67,19 @@ class ICPConfig:
     cache_motion: float = 0.002
     """Speed only (results are exact): a point that moved more than this (metres) since
     its last search remembers only its 2 nearest target points when searched again."""
+    backend: str = "auto"
+    """Where the loop runs: ``"numpy"``, ``"numba"`` (the same loop compiled,
+    :mod:`assemblerl.geometry.compiled`, 1.2-2.2x faster) or ``"auto"`` (numba when it
+    can be imported). Same semantics and results, up to the last bits of the poses; on a
+    flat valley that can move the stopping iteration (see the compiled module)."""
 
     def __post_init__(self) -> None:
         counts_ok = min(self.anderson, self.max_iterations, self.cache_neighbours - 2) >= 0
         lengths = (self.max_correspondence_distance, self.cache_radius, self.cache_motion)
         if not (counts_ok and min(lengths) > 0.0):
             raise ValueError(f"invalid ICP settings: {self}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"unknown ICP backend {self.backend!r}; valid: {list(BACKENDS)}")
 
 
 @dataclass(frozen=True)
@@ -266,6 +288,10 @@ def _rotation_matrix(vec: np.ndarray) -> np.ndarray:
 def _icp(
     src: np.ndarray, target: np.ndarray, tree: Tree, config: ICPConfig, init: np.ndarray
 ) -> ICPResult:
+    if resolve_backend(config.backend) == "numba":
+        from assemblerl.geometry.compiled import compiled_target
+
+        return compiled_target(target).icp(src, config, init)
     max_d = config.max_correspondence_distance
     nearest = CachedNearest(
         tree, target, max_d, config.cache_neighbours, config.cache_radius, config.cache_motion

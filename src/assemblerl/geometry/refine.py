@@ -27,6 +27,7 @@ from assemblerl.geometry.icp import (
     _icp,
     _rigid_fit_uniform,
     check_inputs,
+    resolve_backend,
 )
 from assemblerl.geometry.kdtree import Tree
 from assemblerl.geometry.multistart import MultiStartConfig, TargetIndex, multi_start
@@ -62,7 +63,12 @@ class FastICPConfig:
 
 
 def voxel_icp(
-    source: np.ndarray, starts: np.ndarray, index: TargetIndex, iterations: int, tolerance: float
+    source: np.ndarray,
+    starts: np.ndarray,
+    index: TargetIndex,
+    iterations: int,
+    tolerance: float,
+    backend: str = "auto",
 ) -> np.ndarray:
     """Plain point-to-point ICP of S starts at once on the voxel lookup of ``index``
     (every point corresponds to its approximate nearest target point).
@@ -77,10 +83,17 @@ def voxel_icp(
         Starts at a fixed point (same correspondences as at the step before) are not
         iterated further.
 
+    backend : str
+        As :attr:`~assemblerl.geometry.icp.ICPConfig.backend`.
+
     Returns
     -------
     poses : (S, 4, 4) float
     """
+    if resolve_backend(backend) == "numba":
+        from assemblerl.geometry.compiled import voxel_icp as compiled_voxel_icp
+
+        return compiled_voxel_icp(source, starts, index, iterations, tolerance)
     poses = np.array(starts, dtype=np.float64)
     active = np.arange(len(poses))
     moved = np.matmul(source[None], poses[:, :3, :3].transpose(0, 2, 1)) + poses[:, None, :3, 3]
@@ -141,7 +154,9 @@ def fast_icp(
     exact = replace(config, anderson=config.anderson or fast.anderson)
     if index is not None and 0 < fast.voxel_points:
         head = src[order[: fast.voxel_points]]
-        pose = voxel_icp(head, pose[None], index, fast.voxel_iterations, fast.voxel_tolerance)[0]
+        pose = voxel_icp(
+            head, pose[None], index, fast.voxel_iterations, fast.voxel_tolerance, config.backend
+        )[0]
     if 0 < fast.subsample_points < len(src):
         loose = replace(exact, relative_rmse=max(exact.relative_rmse, fast.subsample_rmse))
         head = src[order[: fast.subsample_points]]
@@ -212,7 +227,9 @@ def refine_starts(
         poses = np.array(starts, dtype=np.float64)
         if fast.voxel_points:
             head = src[np.random.default_rng(fast.seed).permutation(len(src))[: fast.voxel_points]]
-            poses = voxel_icp(head, poses, index, fast.voxel_iterations, fast.voxel_tolerance)
+            poses = voxel_icp(
+                head, poses, index, fast.voxel_iterations, fast.voxel_tolerance, config.backend
+            )
         max_d = config.max_correspondence_distance
         scores = _scores(middle, poses, target_tree, max_d, search.tie_ratio, search.truncation)
         ranked = np.argsort(scores, kind="stable")
