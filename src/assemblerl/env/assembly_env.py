@@ -20,6 +20,7 @@ from assemblerl.features.parts import part_features
 from assemblerl.furniture.library import load_furniture
 from assemblerl.furniture.model import Furniture
 from assemblerl.furniture.procedural import DEFAULT_FURNITURE
+from assemblerl.geometry.icp import ICPConfig
 from assemblerl.geometry.transforms import make_pose
 from assemblerl.groundtruth import GroundTruth
 from assemblerl.presets import Preset, preset_for, resolve_name
@@ -140,7 +141,8 @@ class AssemblyEnv(gym.Env):
     for a fixed random initialisation), ``preset`` and
     the overrides ``n_points``, ``n_th``, ``d_th``, ``max_steps``, ``seed_part``,
     ``scatter`` (``"fixed"`` or ``"episode"``), ``pose_seed``, ``sites_per_part``, ``cache_size``,
-    ``reward_kwargs``, ``obs_layout``.
+    ``reward_kwargs``, ``obs_layout``; ``icp_backend`` (``"auto"``, ``"numpy"`` or
+    ``"numba"``, see :class:`~assemblerl.geometry.icp.ICPConfig`).
 
     ## Version History
     * v0: first version.
@@ -167,6 +169,7 @@ class AssemblyEnv(gym.Env):
         sites_per_part: int = 6,
         cache_size: int = 2048,
         sample_seed: int = 0,
+        icp_backend: str = "auto",
         pose_seed: int | None = None,
         reward_kwargs: dict[str, Any] | None = None,
         obs_layout: str = "flat",
@@ -207,6 +210,7 @@ class AssemblyEnv(gym.Env):
                 registration=registration,
                 sample_seed=sample_seed,
                 cache_size=cache_size,
+                icp=ICPConfig(backend=icp_backend),
             ),
         )
         self.ground_truth = GroundTruth(self.furniture)
