@@ -36,7 +36,8 @@ incorrectness <= n_th?) of ``official`` mode against the exact full-resolution r
 (``ScorerConfig(fast=None)``: plain ICP to Open3D's convergence on all points), and of
 ``robust`` mode against ``global`` mode, with the largest measure differences.
 
-Run: ``python benchmarks/env_step.py [--furniture lack] [--repeat 2] [--quick] [--open3d]``. The
+Run: ``python benchmarks/env_step.py [--furniture lack] [--repeat 2] [--quick] [--open3d]
+[--backend numpy]``. The
 machine is shared: timings are noisy, CPU time (``score``) less so.
 """
 
@@ -56,6 +57,7 @@ from assemblerl.assembly.actions import decode
 from assemblerl.assembly.state import AssemblyState
 from assemblerl.env.assembly_env import AssemblyEnv
 from assemblerl.furniture.model import Furniture
+from assemblerl.geometry.icp import BACKENDS, resolve_backend
 from assemblerl.geometry.measures import build_tree
 from assemblerl.geometry.transforms import transform_points
 from assemblerl.oracle import correct_sequences, split_actions
@@ -88,6 +90,7 @@ class Options:
     random_steps: int
     modes: tuple[str, ...]
     open3d: bool = False
+    backend: str = "auto"
 
 
 def _timed(fn: Callable[[], object]) -> tuple[float, float]:
@@ -97,8 +100,14 @@ def _timed(fn: Callable[[], object]) -> tuple[float, float]:
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
-def _env(name: str, mode: str) -> AssemblyEnv:
-    return AssemblyEnv(furniture=name, library=str(LIBRARY), registration=mode, reward="assemblerl")
+def _env(name: str, mode: str, backend: str = "auto") -> AssemblyEnv:
+    return AssemblyEnv(
+        furniture=name,
+        library=str(LIBRARY),
+        registration=mode,
+        reward="assemblerl",
+        icp_backend=backend,
+    )
 
 
 def _replay(env: AssemblyEnv, prefix: list[int]) -> None:
@@ -330,7 +339,7 @@ def run(short: str, opts: Options) -> tuple[list[str], list[str]]:
     ref_ms = REFERENCE_MS[short]
     here = here_sampling = float("nan")  # Open3D on the same states (official pass)
     for mode in opts.modes:
-        env = _env(name, mode)
+        env = _env(name, mode, opts.backend)
         sequences = _sequences(env, opts)
         t = time_steps(env, sequences, opts)
         invalid = time_invalid(env)
@@ -371,6 +380,9 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="1 order, 1 wrong action per state")
     parser.add_argument("--global", dest="with_global", action="store_true", help="time global")
     parser.add_argument(
+        "--backend", default="auto", choices=BACKENDS, help="ICP backend (ICPConfig.backend)"
+    )
+    parser.add_argument(
         "--open3d",
         action="store_true",
         help="also time the official code's reward step (Open3D) on the same states",
@@ -384,6 +396,7 @@ def main() -> None:
         random_steps=60 if args.quick else 200,
         modes=modes,
         open3d=args.open3d,
+        backend=args.backend,
     )
     if args.open3d:
         try:
@@ -396,6 +409,7 @@ def main() -> None:
     unknown = sorted(set(names) - set(REFERENCE_MS))
     if unknown:
         raise SystemExit(f"unknown furniture {unknown}; valid: {sorted(REFERENCE_MS)}")
+    print(f"ICP backend: {resolve_backend(args.backend)}")
     print(
         f"{'furniture':<11}{'pts':>6} {'mode':<9}{'step':>8}{'p90':>7}{'score':>8}"
         f"{'cached':>8}{'hit':>7}{'invalid':>8}{'rand/s':>8}{'o3d':>6}{'x':>6}{'peakMB':>7}"

@@ -43,6 +43,9 @@ and Lack. Wrong steps, whose fit is poor and flat, differ more. Alg. 1's decisio
 agreed on 87 of 88 audit steps (the other on Liden, an incompleteness near tie); that
 benchmark prints the table.
 ``fast=None`` gives the reference's decisions exactly, at the reference's cost.
+Whichever stages run, their ICP loops (and the voxel stage) run compiled with numba
+unless ``icp.backend`` says ``"numpy"`` (:mod:`assemblerl.geometry.compiled`: the same
+loops, 1.2-2.2x faster, results equal up to the last bits of the poses).
 
 Scores are memoised by a canonical key (the set of connections; in ``official`` mode
 also the assembly's pose, which ICP starts from) in a bounded LRU cache: with fixed
