@@ -155,31 +155,22 @@ if numba is not None:
         )
 
     @jit_inline
+    def _gap2(q, low, high):
+        """Squared distance of q to the interval [low, high]."""
+        v = low - q
+        if v > 0.0:
+            return v * v
+        v = q - high
+        return v * v if v > 0.0 else 0.0
+
+    @jit_inline
     def _box_distance2(q0, q1, q2, lo, hi, node):
         """Squared distance of a point to a node's bounding box."""
-        d2 = 0.0
-        v = lo[node, 0] - q0
-        if v > 0.0:
-            d2 += v * v
-        else:
-            v = q0 - hi[node, 0]
-            if v > 0.0:
-                d2 += v * v
-        v = lo[node, 1] - q1
-        if v > 0.0:
-            d2 += v * v
-        else:
-            v = q1 - hi[node, 1]
-            if v > 0.0:
-                d2 += v * v
-        v = lo[node, 2] - q2
-        if v > 0.0:
-            d2 += v * v
-        else:
-            v = q2 - hi[node, 2]
-            if v > 0.0:
-                d2 += v * v
-        return d2
+        return (
+            _gap2(q0, lo[node, 0], hi[node, 0])
+            + _gap2(q1, lo[node, 1], hi[node, 1])
+            + _gap2(q2, lo[node, 2], hi[node, 2])
+        )
 
     @jit
     def _knn(q0, q1, q2, k, bound2, tree, best_d2, best_i, snode, sdist):
@@ -319,41 +310,51 @@ if numba is not None:
             return -1
         return _keep_near_box(out, n, cell, origin, h, limit, tree[0])
 
+    @jit
+    def _search_buffers():
+        """Scratch arrays of one thread's 1-NN searches: best distance, best index, and
+        the node and distance stacks."""
+        best_d2 = np.empty(1)
+        best_i = np.empty(1, dtype=np.int64)
+        return best_d2, best_i, np.empty(STACK, dtype=np.int64), np.empty(STACK)
+
+    @jit
+    def _grid_chunk(c, chunks, dims, origin, h, band, tree, target, counts, start, lists):
+        """One chunk of cells of a grid pass: their candidate counts (``lists`` empty)
+        or, in the second pass, their candidate lists."""
+        fill = len(lists) > 0
+        n_cells = len(counts)
+        best_d2, best_i, snode, sdist = _search_buffers()
+        out = np.empty(MAX_CANDIDATES, dtype=np.int64)
+        for index in range(c * n_cells // chunks, (c + 1) * n_cells // chunks):
+            if fill and counts[index] <= 0:
+                continue
+            m = _cell_candidates(
+                index, dims, origin, h, band, tree, target, out, best_d2, best_i, snode, sdist
+            )
+            if not fill:
+                counts[index] = m
+                continue
+            for j in range(m):
+                lists[start[index] + j] = out[j]
+
     @jit_parallel
     def _build_grid(origin, h, dims, band, tree, target):
         """Candidate lists of every cell: (start (cells + 1,), indices (tree order),
         near (cells,) bool)."""
         n_cells = dims[0] * dims[1] * dims[2]
         counts = np.full(n_cells, -1, dtype=np.int64)
-        chunks = 256
-        for c in prange(chunks):
-            best_d2 = np.empty(1)
-            best_i = np.empty(1, dtype=np.int64)
-            snode = np.empty(STACK, dtype=np.int64)
-            sdist = np.empty(STACK)
-            out = np.empty(MAX_CANDIDATES, dtype=np.int64)
-            for index in range(c * n_cells // chunks, (c + 1) * n_cells // chunks):
-                counts[index] = _cell_candidates(
-                    index, dims, origin, h, band, tree, target, out, best_d2, best_i, snode, sdist
-                )
         start = np.zeros(n_cells + 1, dtype=np.int64)
+        chunks = 256
+        none = np.empty(0, dtype=np.int32)
+        for c in prange(chunks):
+            _grid_chunk(c, chunks, dims, origin, h, band, tree, target, counts, start, none)
         for index in range(n_cells):
             start[index + 1] = start[index] + max(counts[index], 0)
         lists = np.empty(start[n_cells], dtype=np.int32)
-        for c in prange(chunks):
-            best_d2 = np.empty(1)
-            best_i = np.empty(1, dtype=np.int64)
-            snode = np.empty(STACK, dtype=np.int64)
-            sdist = np.empty(STACK)
-            out = np.empty(MAX_CANDIDATES, dtype=np.int64)
-            for index in range(c * n_cells // chunks, (c + 1) * n_cells // chunks):
-                if counts[index] <= 0:
-                    continue
-                m = _cell_candidates(
-                    index, dims, origin, h, band, tree, target, out, best_d2, best_i, snode, sdist
-                )
-                for j in range(m):
-                    lists[start[index] + j] = out[j]
+        if len(lists):
+            for c in prange(chunks):
+                _grid_chunk(c, chunks, dims, origin, h, band, tree, target, counts, start, lists)
         return start, lists, counts >= 0
 
     @jit_inline
@@ -392,10 +393,7 @@ if numba is not None:
         n = moved.shape[0]
         chunks = 8
         for c in prange(chunks):
-            best_d2 = np.empty(1)
-            best_i = np.empty(1, dtype=np.int64)
-            snode = np.empty(STACK, dtype=np.int64)
-            sdist = np.empty(STACK)
+            best_d2, best_i, snode, sdist = _search_buffers()
             for i in range(c * n // chunks, (c + 1) * n // chunks):
                 _nearest_one(i, moved, grid, tree, best_d2, best_i, snode, sdist, dist, idx)
 
@@ -618,20 +616,7 @@ if numba is not None:
     @jit
     def _fit_all(src, points, nearest):
         """Unweighted Kabsch of src against points[nearest] (icp._rigid_fit_uniform)."""
-        n = src.shape[0]
-        c_src = np.zeros(3)
-        c_dst = np.zeros(3)
-        cross = np.zeros((3, 3))
-        for i in range(n):
-            t = nearest[i]
-            for a in range(3):
-                c_src[a] += src[i, a]
-                c_dst[a] += points[t, a]
-                for b in range(3):
-                    cross[a, b] += src[i, a] * points[t, b]
-        c_src /= n
-        c_dst /= n
-        return _kabsch(n, c_src, c_dst, cross)
+        return _fit_pairs(src, points, np.zeros(src.shape[0]), nearest, np.inf)
 
     @jit
     def _voxel_loop(source, starts, points, origin, inv, upper, table, iterations, tolerance):
