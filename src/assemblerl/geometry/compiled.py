@@ -1,4 +1,4 @@
-"""The ICP loops compiled with numba: the same results as the numpy code, 1.2-2.2x faster.
+"""The ICP loops compiled with numba: the same results as the numpy code, 1.2-2.8x faster.
 
 :func:`assemblerl.geometry.icp.icp` (and the coarse-to-fine stages of
 :mod:`assemblerl.geometry.refine`) run here when the ICP config's ``backend`` resolves to
@@ -29,7 +29,8 @@ sliding on its face) a difference in the last bit can move the iteration at whic
 stopping rule holds: ``benchmarks/compiled_bench.py`` prints how often that happened.
 
 Costs: compiling takes about a minute in a fresh environment; numba caches the machine
-code next to this file, after which loading takes about a second. Building the grid of
+code (in ``__pycache__`` beside this file, or its user cache directory where that is
+read-only), after which loading takes about a second. Building the grid of
 a target cloud takes about a second (once per target; :func:`compiled_target` keeps the
 last few).
 """

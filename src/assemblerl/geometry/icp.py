@@ -13,7 +13,8 @@ Speed: the target KD-tree (:func:`~assemblerl.geometry.measures.build_tree`) is 
 once by the caller. Inside the loop the nearest neighbours stay exact but most tree
 searches are skipped
 (:class:`~assemblerl.geometry.nearest.CachedNearest`). Optional Anderson acceleration
-cuts the iterations.
+cuts the iterations. By default the loop runs compiled (:attr:`ICPConfig.backend`,
+:mod:`assemblerl.geometry.compiled`); this module's numpy loop is its reference.
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ class ICPConfig:
     its last search remembers only its 2 nearest target points when searched again."""
     backend: str = "auto"
     """Where the loop runs: ``"numpy"``, ``"numba"`` (the same loop compiled,
-    :mod:`assemblerl.geometry.compiled`, 1.2-2.2x faster) or ``"auto"`` (numba when it
+    :mod:`assemblerl.geometry.compiled`, 1.2-2.8x faster) or ``"auto"`` (numba when it
     can be imported). Same semantics and results, up to the last bits of the poses; on a
     flat valley that can move the stopping iteration (see the compiled module)."""
 

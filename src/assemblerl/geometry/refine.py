@@ -82,7 +82,6 @@ def voxel_icp(
         At most this many steps; fewer when no point moves more than ``tolerance``.
         Starts at a fixed point (same correspondences as at the step before) are not
         iterated further.
-
     backend : str
         As :attr:`~assemblerl.geometry.icp.ICPConfig.backend`.
 
