@@ -179,3 +179,25 @@ def test_robust_anchors_cover_every_place_the_seed_fits() -> None:
         for part in env.state.assembled_parts:
             far = np.mean(score.part_distances(part) > 0.03 * env.scorer.scale)
             assert far < 0.05, (len(env.state.connections), part, far)
+
+
+@pytest.mark.parametrize("mode", ["official", "robust"])
+def test_numpy_and_compiled_backends_score_alike(table: Furniture, mode: str) -> None:
+    # the numpy loops stay the reference of the compiled ones (the default): the same
+    # iterations, poses to the last bits and the same measures and decisions
+    pytest.importorskip("numba")
+    config = ScorerConfig(n_points=2000, registration=mode)
+    scores = {}
+    for backend in ("numpy", "numba"):
+        icp = dataclasses.replace(config.icp, backend=backend)
+        scorer = CloudScorer(table, dataclasses.replace(config, icp=icp))
+        scores[backend] = [scorer.score(state) for state in _states(table)]
+    n_th = preset_for(table).n_th
+    for i, (a, b) in enumerate(zip(scores["numpy"], scores["numba"], strict=True)):
+        assert a.n_iterations == b.n_iterations
+        np.testing.assert_allclose(a.transformation, b.transformation, atol=1e-9)
+        assert a.measures.incorrectness == b.measures.incorrectness
+        assert a.measures.incompleteness == pytest.approx(b.measures.incompleteness, abs=1e-9)
+        if i:
+            prev_a, prev_b = scores["numpy"][i - 1], scores["numba"][i - 1]
+            assert decisions(prev_a, a, n_th) == decisions(prev_b, b, n_th)
