@@ -268,10 +268,28 @@ class Agreement:
     """Largest |difference| of incompleteness, correct steps (metres)."""
     d_incorrectness: int = 0
     """Largest |difference| of incorrectness, correct steps (points)."""
+    d_incorrectness_any: int = 0
+    """Largest |difference| of incorrectness, any step (points)."""
+    d_pose: float = 0.0
+    """Largest |difference| of a registration's matrix entries, any step."""
+    iterations_differ: int = 0
+    """Steps whose final ICP stages made different numbers of iterations."""
+    fast_wall: list = dataclasses.field(default_factory=list)
+    """Wall seconds of ``fast``'s scores of the audit steps..."""
+    ref_wall: list = dataclasses.field(default_factory=list)
+    """...and of the reference's."""
 
     def add(self, fast: tuple[Score, Score], ref: tuple[Score, Score], n_th: int, ok: bool):
         a, b = decisions(*fast, n_th), decisions(*ref, n_th)
         self.steps += 1
+        m, r = fast[1].measures, ref[1].measures
+        self.d_incorrectness_any = max(
+            self.d_incorrectness_any, abs(m.incorrectness - r.incorrectness)
+        )
+        self.d_pose = max(
+            self.d_pose, float(np.abs(fast[1].transformation - ref[1].transformation).max())
+        )
+        self.iterations_differ += fast[1].n_iterations != ref[1].n_iterations
         self.incompleteness += a[0] == b[0]
         self.incorrectness += a[1] == b[1]
         self.both += a == b
@@ -281,7 +299,6 @@ class Agreement:
         change = ref[1].measures.incompleteness - ref[0].measures.incompleteness
         self.near_ties += a[0] != b[0] and abs(change) < 1e-4
         if ok:
-            m, r = fast[1].measures, ref[1].measures
             self.d_incompleteness = max(
                 self.d_incompleteness, abs(m.incompleteness - r.incompleteness)
             )
@@ -308,10 +325,13 @@ def agreement(
             picks = rng.choice(wrong, min(opts.n_wrong, len(wrong)), replace=False)
             for a in [action, *(int(w) for w in picks)]:
                 child = state.apply(f, decode(a, f.n_parts, f.sites_per_part))[0]
-                cpu = time.process_time()
+                wall, cpu = time.perf_counter(), time.process_time()
                 reference = ref.score(child)
                 result.ref_cpu.append(time.process_time() - cpu)
+                result.ref_wall.append(time.perf_counter() - wall)
+                wall = time.perf_counter()
                 scores = fast.score(child), reference
+                result.fast_wall.append(time.perf_counter() - wall)
                 result.add((parents[0], scores[0]), (parents[1], scores[1]), n_th, a == action)
             state = state.apply(f, decode(action, f.n_parts, f.sites_per_part))[0]
             parents = fast.score(state), ref.score(state)
