@@ -172,23 +172,25 @@ def floor(scorer: CloudScorer, state: AssemblyState) -> float:
     return time.perf_counter() - start
 
 
-_OPEN3D_MESHES: dict[int, list] = {}
-"""Open3D meshes of every part of a furniture (part frames), by ``id`` of the furniture."""
+_OPEN3D_MESHES: dict[int, tuple[Furniture, list]] = {}
+"""Open3D meshes of every part of a furniture (part frames), by ``id`` of the furniture
+(kept with it, so a reused ``id`` of a furniture gone is not taken for it)."""
 
 
 def _open3d_meshes(furniture: Furniture) -> list:
     import open3d as o3d  # optional: only with --open3d
 
-    key = id(furniture)
-    if key not in _OPEN3D_MESHES:
-        _OPEN3D_MESHES[key] = [
+    hit = _OPEN3D_MESHES.get(id(furniture))
+    if hit is None or hit[0] is not furniture:
+        meshes = [
             o3d.geometry.TriangleMesh(
                 o3d.utility.Vector3dVector(np.array(p.mesh.vertices, dtype=np.float64)),
                 o3d.utility.Vector3iVector(np.array(p.mesh.faces, dtype=np.int32)),
             )
             for p in furniture.parts
         ]
-    return _OPEN3D_MESHES[key]
+        hit = _OPEN3D_MESHES[id(furniture)] = (furniture, meshes)
+    return hit[1]
 
 
 def open3d_step(scorer: CloudScorer, state: AssemblyState) -> tuple[float, float]:
