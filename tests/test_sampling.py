@@ -131,3 +131,54 @@ def test_part_sampler_rejects_bad_parts(parts, chosen, pose_count) -> None:
     sampler = PartSampler(parts)
     with pytest.raises(ValueError):
         sampler.sample(chosen, np.tile(np.eye(4), (pose_count, 1, 1)), 10, seed=0)
+
+
+def _uneven_mesh(n_faces: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A triangle soup of very uneven areas (some zero) over a few orders of magnitude,
+    like the paper's meshes (tens of thousands of faces, a few large ones)."""
+    rng = np.random.default_rng(seed)
+    vertices = rng.normal(size=(3 * n_faces, 3)) * rng.lognormal(0.0, 2.0, (3 * n_faces, 1))
+    faces = np.arange(3 * n_faces).reshape(-1, 3)
+    degenerate = rng.random(n_faces) < 0.05  # zero area: two corners equal
+    faces[degenerate, 2] = faces[degenerate, 1]
+    return vertices, faces
+
+
+@pytest.mark.parametrize(("n_faces", "seed"), [(1, 0), (7, 1), (500, 2), (40_000, 3)])
+def test_compiled_draw_is_bitwise_the_numpy_draw(n_faces, seed) -> None:
+    pytest.importorskip("numba")
+    table = FaceTable.from_arrays(*_uneven_mesh(n_faces, seed))
+    for n in (1, 999, 20_000):
+        a = table.draw(n, np.random.default_rng(seed), backend="numpy")
+        b = table.draw(n, np.random.default_rng(seed), backend="numba")
+        assert np.array_equal(a, b)
+
+
+def test_compiled_face_lookup_is_searchsorted_at_the_edges() -> None:
+    # keys exactly on cumulative areas (faces of zero area repeat them), at 0, at the
+    # total and between buckets: the face picked is searchsorted's, clipped
+    compiled_sampling = pytest.importorskip("assemblerl.geometry.compiled_sampling")
+    rng = np.random.default_rng(4)
+    areas = rng.lognormal(0.0, 3.0, 3000)
+    areas[rng.random(3000) < 0.1] = 0.0
+    cum = np.cumsum(areas)
+    buckets = compiled_sampling.face_buckets(cum)
+    keys = np.concatenate(
+        [cum, np.nextafter(cum, 0.0), np.nextafter(cum, np.inf), [0.0], rng.random(5000) * cum[-1]]
+    )
+    keys = keys[keys <= cum[-1]]
+    n_faces = len(cum)
+    origins = np.arange(n_faces, dtype=np.float64)[:, None] * np.ones(3)
+    points = compiled_sampling.draw_faces(
+        cum, buckets, origins, np.zeros((n_faces, 2, 3)), keys, np.zeros((len(keys), 2))
+    )
+    expected = np.minimum(np.searchsorted(cum, keys, side="right"), n_faces - 1)
+    assert np.array_equal(points[:, 0].astype(np.int64), expected)
+
+
+def test_part_sampler_same_cloud_with_either_backend(parts) -> None:
+    pytest.importorskip("numba")
+    poses = np.stack([random_pose(np.random.default_rng(i)) for i in range(3)])
+    a = PartSampler(parts, "numpy").sample_labeled([0, 1, 2], poses, 5000, seed=3)
+    b = PartSampler(parts, "numba").sample_labeled([0, 1, 2], poses, 5000, seed=3)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])

@@ -207,7 +207,7 @@ class CloudScorer:
     def __init__(self, furniture: Furniture, config: ScorerConfig | None = None) -> None:
         self.furniture = furniture
         self.config = config or ScorerConfig()
-        self.sampler = PartSampler([p.mesh for p in furniture.parts])
+        self.sampler = PartSampler([p.mesh for p in furniture.parts], self.config.icp.backend)
         n = self.config.n_points
         self.target = self.sampler.sample(
             range(furniture.n_parts), furniture.target_poses(), n, seed=self.config.sample_seed
