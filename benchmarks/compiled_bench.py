@@ -10,28 +10,75 @@ uncached score with each backend and their ratio; then how many steps differ in 
 iterations, the largest pose difference, the largest incorrectness difference (points,
 any step) and the number of steps whose Alg. 1 decisions differ.
 
-Run: ``python benchmarks/compiled_bench.py [--furniture liden ...] [--wrong 1]``. The
-first run in a fresh environment compiles the loops (about a minute; cached after).
+Before that, the compiled surface sampling
+(:mod:`assemblerl.geometry.compiled_sampling`): on the same states, P^t drawn by the
+scorer's sampler with each backend, interleaved; median wall ms per draw, their ratio,
+and whether every cloud was bitwise the same.
+
+Run: ``python benchmarks/compiled_bench.py [--furniture liden ...] [--wrong 1]
+[--only sampling|icp]``. The first run in a fresh environment compiles the loops (about
+a minute; cached after).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import time
 
 import numpy as np
-from env_step import REFERENCE_MS, Options, _env, _sequences, agreement
+from env_step import REFERENCE_MS, Options, _child, _env, _replay, _sequences, agreement
 
+from assemblerl.oracle import split_actions
 from assemblerl.presets import SHORT_NAMES
 from assemblerl.reward.scoring import CloudScorer
+
+
+def sampling(furniture: list[str], opts: Options, repeat: int = 5) -> None:
+    """The sampling table (see the module docstring)."""
+    print(f"{'furniture':<11}{'states':>7}{'numpy ms':>9}{'numba ms':>9}{'x':>6}{'same':>6}")
+    for short in furniture:
+        env = _env(SHORT_NAMES[short], "official")
+        sampler, scorer = env.scorer.sampler, env.scorer
+        states = []
+        rng = np.random.default_rng(1)
+        for seq in _sequences(env, opts):
+            for depth, action in enumerate(seq):
+                _replay(env, seq[:depth])
+                assert env.state is not None
+                wrong = split_actions(env.ground_truth, env.state)[1]
+                picks = rng.choice(wrong, min(opts.n_wrong, len(wrong)), replace=False)
+                states += [_child(env, int(a)) for a in [action, *picks]]
+        wall: dict[str, list[float]] = {"numpy": [], "numba": []}
+        same = True
+        for state in states:
+            clouds = {}
+            for _ in range(repeat):
+                for backend in wall:
+                    sampler.backend = backend
+                    start = time.perf_counter()
+                    clouds[backend] = scorer.sample_partial(state)
+                    wall[backend].append(time.perf_counter() - start)
+            same &= all(np.array_equal(a, b) for a, b in zip(*clouds.values(), strict=True))
+        slow, fast = 1e3 * np.median(wall["numpy"]), 1e3 * np.median(wall["numba"])
+        print(
+            f"{short:<11}{len(states):7d}{slow:9.2f}{fast:9.2f}{slow / fast:6.1f}"
+            f"{'yes' if same else 'NO':>6}",
+            flush=True,
+        )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--furniture", nargs="+", default=list(REFERENCE_MS))
     parser.add_argument("--wrong", type=int, default=1, help="wrong actions per state")
+    parser.add_argument("--only", choices=("sampling", "icp"), help="one of the two tables")
     args = parser.parse_args()
     opts = Options(n_sequences=1, n_wrong=args.wrong, repeat=1, random_steps=0, modes=())
+    if args.only != "icp":
+        sampling(args.furniture, opts)
+    if args.only == "sampling":
+        return
     print(
         f"{'furniture':<11}{'mode':<9}{'steps':>6}{'numpy ms':>9}{'numba ms':>9}{'x':>6}"
         f"{'its!=':>6}{'max|dT|':>9}{'|dcor|':>7}{'dec!=':>6}"

@@ -14,8 +14,8 @@ in its own frame (rigid poses preserve area) and only the drawn points are trans
 The face areas themselves come from trimesh.
 
 The face lookup and the barycentric combination run compiled with numba when it is
-installed (:mod:`assemblerl.geometry.compiled_sampling`, about 7x faster per draw); the
-random numbers are numpy's either way and the points are bitwise the same.
+installed (:mod:`assemblerl.geometry.compiled_sampling`); the random numbers are numpy's
+either way and the points are bitwise the same.
 """
 
 from __future__ import annotations
