@@ -15,8 +15,12 @@ Before that, the compiled surface sampling
 scorer's sampler with each backend, interleaved; median wall ms per draw, their ratio,
 and whether every cloud was bitwise the same.
 
+Then the compiled loop's remembered neighbours (``compiled.REMEMBER``): the same states
+scored with and without, interleaved, 3 times each: median CPU ms per uncached score,
+their ratio, and whether every score (iterations, pose, distances) was bitwise the same.
+
 Run: ``python benchmarks/compiled_bench.py [--furniture liden ...] [--wrong 1]
-[--only sampling|icp]``. The first run in a fresh environment compiles the loops (about
+[--only sampling|remember|icp]``. The first run in a fresh environment compiles the loops (about
 a minute; cached after).
 """
 
@@ -29,9 +33,27 @@ import time
 import numpy as np
 from env_step import REFERENCE_MS, Options, _child, _env, _replay, _sequences, agreement
 
+from assemblerl.assembly.state import AssemblyState
+from assemblerl.env.assembly_env import AssemblyEnv
+from assemblerl.geometry import compiled
 from assemblerl.oracle import split_actions
 from assemblerl.presets import SHORT_NAMES
 from assemblerl.reward.scoring import CloudScorer
+
+
+def _states(env: AssemblyEnv, opts: Options) -> list[AssemblyState]:
+    """The audit states of ``env``: along one correct order, the correct child and
+    ``opts.n_wrong`` wrong children of every state."""
+    states = []
+    rng = np.random.default_rng(1)
+    for seq in _sequences(env, opts):
+        for depth, action in enumerate(seq):
+            _replay(env, seq[:depth])
+            assert env.state is not None
+            wrong = split_actions(env.ground_truth, env.state)[1]
+            picks = rng.choice(wrong, min(opts.n_wrong, len(wrong)), replace=False)
+            states += [_child(env, int(a)) for a in [action, *picks]]
+    return states
 
 
 def sampling(furniture: list[str], opts: Options, repeat: int = 5) -> None:
@@ -40,15 +62,7 @@ def sampling(furniture: list[str], opts: Options, repeat: int = 5) -> None:
     for short in furniture:
         env = _env(SHORT_NAMES[short], "official")
         sampler, scorer = env.scorer.sampler, env.scorer
-        states = []
-        rng = np.random.default_rng(1)
-        for seq in _sequences(env, opts):
-            for depth, action in enumerate(seq):
-                _replay(env, seq[:depth])
-                assert env.state is not None
-                wrong = split_actions(env.ground_truth, env.state)[1]
-                picks = rng.choice(wrong, min(opts.n_wrong, len(wrong)), replace=False)
-                states += [_child(env, int(a)) for a in [action, *picks]]
+        states = _states(env, opts)
         wall: dict[str, list[float]] = {"numpy": [], "numba": []}
         same = True
         for state in states:
@@ -68,16 +82,54 @@ def sampling(furniture: list[str], opts: Options, repeat: int = 5) -> None:
         )
 
 
+def remember(furniture: list[str], opts: Options, repeat: int = 3) -> None:
+    """The remembered-neighbours table (see the module docstring)."""
+    print(f"{'furniture':<11}{'mode':<9}{'states':>7}{'without':>8}{'with':>8}{'x':>6}{'same':>6}")
+    for short in furniture:
+        for mode in ("official", "robust"):
+            env = _env(SHORT_NAMES[short], mode)
+            scorer = env.scorer
+            states = _states(env, opts)
+            cpu: dict[bool, list[float]] = {False: [], True: []}
+            same = True
+            try:
+                for _ in range(repeat):
+                    for state in states:
+                        scores = {}
+                        for flag in cpu:
+                            compiled.REMEMBER = flag
+                            scorer.evict(state)
+                            start = time.process_time()
+                            scores[flag] = scorer.score(state)
+                            cpu[flag].append(time.process_time() - start)
+                        a, b = scores[False], scores[True]
+                        same &= a.n_iterations == b.n_iterations
+                        same &= np.array_equal(a.transformation, b.transformation)
+                        same &= np.array_equal(a.distances, b.distances)
+            finally:
+                compiled.REMEMBER = True
+            slow, fast = 1e3 * np.median(cpu[False]), 1e3 * np.median(cpu[True])
+            print(
+                f"{short:<11}{mode:<9}{len(states):7d}{slow:8.1f}{fast:8.1f}{slow / fast:6.2f}"
+                f"{'yes' if same else 'NO':>6}",
+                flush=True,
+            )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--furniture", nargs="+", default=list(REFERENCE_MS))
     parser.add_argument("--wrong", type=int, default=1, help="wrong actions per state")
-    parser.add_argument("--only", choices=("sampling", "icp"), help="one of the two tables")
+    parser.add_argument(
+        "--only", choices=("sampling", "remember", "icp"), help="one of the three tables"
+    )
     args = parser.parse_args()
     opts = Options(n_sequences=1, n_wrong=args.wrong, repeat=1, random_steps=0, modes=())
-    if args.only != "icp":
+    if args.only in (None, "sampling"):
         sampling(args.furniture, opts)
-    if args.only == "sampling":
+    if args.only in (None, "remember"):
+        remember(args.furniture, opts)
+    if args.only not in (None, "icp"):
         return
     print(
         f"{'furniture':<11}{'mode':<9}{'steps':>6}{'numpy ms':>9}{'numba ms':>9}{'x':>6}"

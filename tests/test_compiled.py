@@ -110,6 +110,49 @@ def test_results_do_not_depend_on_the_thread_count(board, target):
     assert np.array_equal(one.distances, many.distances)
 
 
+@pytest.mark.parametrize("step", [1e-5, 1e-3, 2e-2])
+def test_remembered_neighbours_stay_exact(board, target, step):
+    # queries near the surface (grid cells) and far from it (KD-tree) walk in small,
+    # medium and large steps; with the per-point memory every pass must still return
+    # pykdtree's distances bitwise, and small steps must be answered from memory
+    rng = np.random.default_rng(7)
+    n = 3000
+    queries = board[rng.integers(0, len(board), n)] + rng.normal(0.0, 0.004, (n, 3))
+    queries[::10] += np.array([0.0, 0.0, 0.5])  # off the grid's band
+    tree = PointTree(board)
+    ref, ref_t, ref_lb = compiled._new_cache(n)
+    dist, idx = np.empty(n), np.empty(n, dtype=np.int64)
+    answered_from_memory = 0
+    for _ in range(6):
+        before = ref.copy()
+        compiled._nearest(queries, target.grid, target.tree, dist, idx, ref, ref_t, ref_lb)
+        answered_from_memory += int(np.sum(np.all(ref == before, axis=1)))
+        assert np.array_equal(dist, tree.query(queries, k=1)[0])
+        assert np.array_equal(np.linalg.norm(queries - board[idx], axis=1), dist)
+        queries = queries + rng.normal(0.0, step, queries.shape)
+    if step <= 1e-3:
+        assert answered_from_memory > n  # most points, most passes
+    assert np.all(ref_lb > 0.0)  # every point remembered (grid and KD-tree alike)
+
+
+@pytest.mark.parametrize("seed", [0, 5])
+def test_icp_is_the_same_with_and_without_remembered_neighbours(board, target, seed):
+    truth = _rigid(seed, angle=0.1, shift=0.03)
+    source = np.vstack([board[::3], board[1::7] + np.array([0.0, 0.0, 0.2])])
+    source = source @ truth[:3, :3].T + truth[:3, 3]
+    results = {}
+    for remember in (False, True):
+        compiled.REMEMBER = remember
+        try:
+            results[remember] = target.icp(source, ICPConfig(anderson=5), np.eye(4))
+        finally:
+            compiled.REMEMBER = True
+    a, b = results[False], results[True]
+    assert a.n_iterations == b.n_iterations > 5
+    assert np.array_equal(a.transformation, b.transformation)
+    assert np.array_equal(a.distances, b.distances)
+
+
 def test_targets_are_kept_by_content(board):
     first = compiled.compiled_target(board)
     assert compiled.compiled_target(board.copy()) is first  # another array, same cloud

@@ -19,7 +19,17 @@ neighbours are compiled too, and stay exact:
   <= U``, the largest distance from ``t`` to the cell, so ``NN(q)`` is among the target
   points within ``U`` of the cell; those are the cell's list. Cells farther than
   ``band`` from the target, cells with too many candidates and queries off the grid
-  use the KD-tree.
+  use the KD-tree;
+* within one ICP loop every point remembers where it was last searched, its nearest
+  target point then, and a radius around that place free of other target points (the
+  second nearest in its cell's list or the cell's limit ``U``, whichever is closer; the
+  second nearest by the KD-tree off the grid). While the point stays within that
+  radius minus its distance to the remembered neighbour, the neighbour is still the
+  nearest (triangle inequality) and no search is made. Late ICP iterations move points
+  by fractions of a millimetre, so most of their passes cost one distance per point:
+  a pass at a converged pose 0.16 ms against 0.85 ms for 5000 points on Agne, scores
+  1.04-1.33x faster (session 11; ``python benchmarks/compiled_bench.py --only
+  remember``), the same results.
 
 Only the per-point nearest-neighbour search runs in parallel (numba threads); every sum
 is sequential, so results do not depend on the number of threads. Ties (two target
@@ -58,6 +68,10 @@ LEAF_SIZE = 12
 """Points per KD-tree leaf."""
 MAX_CANDIDATES = 4096
 """A grid cell with more candidates than this is left to the KD-tree."""
+REMEMBER = True
+"""Whether the ICP loop remembers every point's nearest neighbour between its passes
+(see the module docstring). Speed only: results are the same either way (read at each
+call, so a benchmark or test can compare)."""
 
 
 def available() -> bool:
@@ -282,9 +296,10 @@ if numba is not None:
     def _cell_candidates(
         index, dims, origin, h, band, tree, target, out, best_d2, best_i, snode, sdist
     ):
-        """Candidate list (tree-order indices) of grid cell ``index`` into ``out``; its
-        length, or -1 when the cell is left to the KD-tree (farther than ``band`` from
-        the target, or too many candidates)."""
+        """Candidate list (tree-order indices) of grid cell ``index`` into ``out``: its
+        length (-1 when the cell is left to the KD-tree: farther than ``band`` from the
+        target, or too many candidates) and the distance from the cell beyond which
+        every target point not in the list lies."""
         cell = np.empty(3, dtype=np.int64)
         cell[0] = index // (dims[1] * dims[2])
         cell[1] = (index // dims[2]) % dims[1]
@@ -296,7 +311,7 @@ if numba is not None:
             centre[0], centre[1], centre[2], 1, band * band, tree, best_d2, best_i, snode, sdist
         )
         if found == 0:
-            return -1
+            return -1, 0.0
         # U: the largest distance from the centre's nearest point t to the cell, a bound
         # of every query's nearest distance in it; every candidate lies within U of the
         # box, hence within U + h*sqrt(3)/2 of the centre
@@ -308,21 +323,22 @@ if numba is not None:
         reach = (limit + 0.5 * h * math.sqrt(3.0) + 1e-9) ** 2
         n = _radius_collect(centre[0], centre[1], centre[2], reach, tree, out, snode)
         if n > out.shape[0]:
-            return -1
-        return _keep_near_box(out, n, cell, origin, h, limit, tree[0])
+            return -1, 0.0
+        return _keep_near_box(out, n, cell, origin, h, limit, tree[0]), limit
 
     @jit
     def _search_buffers():
-        """Scratch arrays of one thread's 1-NN searches: best distance, best index, and
-        the node and distance stacks."""
-        best_d2 = np.empty(1)
-        best_i = np.empty(1, dtype=np.int64)
+        """Scratch arrays of one thread's 1- or 2-NN searches: best distances, best
+        indices, and the node and distance stacks."""
+        best_d2 = np.empty(2)
+        best_i = np.empty(2, dtype=np.int64)
         return best_d2, best_i, np.empty(STACK, dtype=np.int64), np.empty(STACK)
 
     @jit
-    def _grid_chunk(c, chunks, dims, origin, h, band, tree, target, counts, start, lists):
+    def _grid_chunk(c, chunks, dims, origin, h, band, tree, target, counts, start, lists, limits):
         """One chunk of cells of a grid pass: their candidate counts (``lists`` empty)
-        or, in the second pass, their candidate lists."""
+        or, in the second pass, their candidate lists and limits (rounded down to
+        float32, so still a bound)."""
         fill = len(lists) > 0
         n_cells = len(counts)
         best_d2, best_i, snode, sdist = _search_buffers()
@@ -330,7 +346,7 @@ if numba is not None:
         for index in range(c * n_cells // chunks, (c + 1) * n_cells // chunks):
             if fill and counts[index] <= 0:
                 continue
-            m = _cell_candidates(
+            m, limit = _cell_candidates(
                 index, dims, origin, h, band, tree, target, out, best_d2, best_i, snode, sdist
             )
             if not fill:
@@ -338,32 +354,64 @@ if numba is not None:
                 continue
             for j in range(m):
                 lists[start[index] + j] = out[j]
+            limits[index] = np.float32(limit * (1.0 - 1e-6))
 
     @jit_parallel
     def _build_grid(origin, h, dims, band, tree, target):
         """Candidate lists of every cell: (start (cells + 1,), indices (tree order),
-        near (cells,) bool)."""
+        near (cells,) bool, limits (cells,) float32: every target point not in a
+        cell's list is farther than that from the cell)."""
         n_cells = dims[0] * dims[1] * dims[2]
         counts = np.full(n_cells, -1, dtype=np.int64)
         start = np.zeros(n_cells + 1, dtype=np.int64)
         chunks = 256
         none = np.empty(0, dtype=np.int32)
+        limits = np.zeros(n_cells, dtype=np.float32)
         for c in prange(chunks):
-            _grid_chunk(c, chunks, dims, origin, h, band, tree, target, counts, start, none)
+            _grid_chunk(c, chunks, dims, origin, h, band, tree, target, counts, start, none, limits)
         for index in range(n_cells):
             start[index + 1] = start[index] + max(counts[index], 0)
         lists = np.empty(start[n_cells], dtype=np.int32)
         if len(lists):
             for c in prange(chunks):
-                _grid_chunk(c, chunks, dims, origin, h, band, tree, target, counts, start, lists)
-        return start, lists, counts >= 0
+                _grid_chunk(
+                    c, chunks, dims, origin, h, band, tree, target, counts, start, lists, limits
+                )
+        return start, lists, counts >= 0, limits
 
     @jit_inline
-    def _nearest_one(i, moved, grid, tree, best_d2, best_i, snode, sdist, dist, idx):
-        """Exact nearest target point of moved[i] into dist[i], idx[i] (original index)."""
-        origin, inv_h, dims, start, lists, near = grid
+    def _nearest_one(
+        i, moved, grid, tree, best_d2, best_i, snode, sdist, dist, idx, ref, ref_t, ref_lb
+    ):
+        """Exact nearest target point of moved[i] into dist[i], idx[i] (original index).
+
+        The cache (empty arrays for none): for every point, where it was last searched
+        (``ref``), its nearest target point then (``ref_t``, tree order) and a distance
+        ``lb`` from ``ref`` within which no other target point lies (``ref_lb``, 0 when
+        unset: the second nearest in the cell's list or the cell's limit, whichever is
+        closer; the second nearest by the KD-tree off the grid). A point that moved by
+        ``m`` from ``ref`` and is within ``lb - m`` of that target point still has it as
+        its nearest (triangle inequality), so its distance is computed without a search;
+        the distance is the same expression as a search's, so results do not change.
+        """
+        origin, inv_h, dims, start, lists, near, limits, inverse = grid
+        cached = ref_lb.shape[0] > 0
         pts, perm = tree[0], tree[1]
         p0, p1, p2 = moved[i, 0], moved[i, 1], moved[i, 2]
+        if cached and ref_lb[i] > 0.0:
+            x = p0 - ref[i, 0]
+            y = p1 - ref[i, 1]
+            z = p2 - ref[i, 2]
+            m = math.sqrt(x * x + y * y + z * z)
+            t = ref_t[i]
+            x = p0 - pts[t, 0]
+            y = p1 - pts[t, 1]
+            z = p2 - pts[t, 2]
+            d = math.sqrt(x * x + y * y + z * z)
+            if d + m + 1e-12 <= ref_lb[i]:  # the margin covers the rounding of d and m
+                dist[i] = d
+                idx[i] = perm[t]
+                return
         fx = math.floor((p0 - origin[0]) * inv_h)
         fy = math.floor((p1 - origin[1]) * inv_h)
         fz = math.floor((p2 - origin[2]) * inv_h)
@@ -371,6 +419,7 @@ if numba is not None:
             cell = (int(fx) * dims[1] + int(fy)) * dims[2] + int(fz)
             if near[cell]:
                 best = np.inf
+                second = np.inf
                 arg = -1
                 for j in range(start[cell], start[cell + 1]):
                     t = lists[j]
@@ -379,24 +428,63 @@ if numba is not None:
                     z = p2 - pts[t, 2]
                     d2 = x * x + y * y + z * z
                     if d2 < best:
+                        second = best
                         best = d2
                         arg = t
+                    elif d2 < second:
+                        second = d2
                 dist[i] = math.sqrt(best)
                 idx[i] = perm[arg]
+                if cached:
+                    ref[i, 0], ref[i, 1], ref[i, 2] = p0, p1, p2
+                    ref_t[i] = arg
+                    ref_lb[i] = min(math.sqrt(second), np.float64(limits[cell]))
                 return
-        _knn(p0, p1, p2, 1, np.inf, tree, best_d2, best_i, snode, sdist)
+        k = 2 if cached and tree[0].shape[0] > 1 else 1
+        _knn(p0, p1, p2, k, np.inf, tree, best_d2, best_i, snode, sdist)
         dist[i] = math.sqrt(best_d2[0])
         idx[i] = best_i[0]
+        if cached:
+            ref_lb[i] = 0.0
+            if k == 2:
+                ref[i, 0], ref[i, 1], ref[i, 2] = p0, p1, p2
+                ref_t[i] = inverse[best_i[0]]
+                ref_lb[i] = math.sqrt(best_d2[1])
 
     @jit_parallel
-    def _nearest(moved, grid, tree, dist, idx):
-        """Exact nearest target points of all rows of ``moved`` (parallel over chunks)."""
+    def _nearest(moved, grid, tree, dist, idx, ref, ref_t, ref_lb):
+        """Exact nearest target points of all rows of ``moved`` (parallel over chunks),
+        with the per-point cache of :func:`_nearest_one` (empty arrays for none; passed
+        as arrays, not a tuple: numba's parallel loops did not write through a tuple)."""
         n = moved.shape[0]
         chunks = 8
         for c in prange(chunks):
             best_d2, best_i, snode, sdist = _search_buffers()
             for i in range(c * n // chunks, (c + 1) * n // chunks):
-                _nearest_one(i, moved, grid, tree, best_d2, best_i, snode, sdist, dist, idx)
+                _nearest_one(
+                    i,
+                    moved,
+                    grid,
+                    tree,
+                    best_d2,
+                    best_i,
+                    snode,
+                    sdist,
+                    dist,
+                    idx,
+                    ref,
+                    ref_t,
+                    ref_lb,
+                )
+
+    @jit
+    def _no_cache():
+        return np.empty((0, 3)), np.empty(0, dtype=np.int64), np.empty(0)
+
+    @jit
+    def _new_cache(n):
+        """A cache of :func:`_nearest_one` for n points, empty (every point searched)."""
+        return np.empty((n, 3)), np.zeros(n, dtype=np.int64), np.zeros(n)
 
     # ------------------------------------------------------------------- ICP pieces
 
@@ -525,19 +613,22 @@ if numba is not None:
         return out
 
     @jit
-    def _evaluate(pose, src, grid, tree, target, moved, dist, idx, max_d):
+    def _evaluate(pose, src, grid, tree, target, moved, dist, idx, max_d, cache):
         _transform(pose, src, moved)
-        _nearest(moved, grid, tree, dist, idx)
+        _nearest(moved, grid, tree, dist, idx, cache[0], cache[1], cache[2])
         return _stats(dist, max_d)
 
     @jit
-    def _icp_loop(src, target, grid, tree, init, max_d, max_iter, rel_fit, rel_rmse, history):
+    def _icp_loop(
+        src, target, grid, tree, init, max_d, max_iter, rel_fit, rel_rmse, history, remember
+    ):
         """The loop of :func:`assemblerl.geometry.icp._icp`, step for step."""
         n = src.shape[0]
         moved, dist, idx = np.empty((n, 3)), np.empty(n), np.empty(n, dtype=np.int64)
         moved_n, dist_n, idx_n = np.empty((n, 3)), np.empty(n), np.empty(n, dtype=np.int64)
         pose = init.copy()
-        fit, rmse, energy = _evaluate(pose, src, grid, tree, target, moved, dist, idx, max_d)
+        cache = _new_cache(n if remember else 0)  # every evaluation moves the same points
+        fit, rmse, energy = _evaluate(pose, src, grid, tree, target, moved, dist, idx, max_d, cache)
         width = max(history, 1)
         init_inv = np.linalg.inv(init)
         dg = np.zeros((6, width))
@@ -577,14 +668,14 @@ if numba is not None:
                     trial = rel @ init
                     accelerated = True
             fit_n, rmse_n, energy_n = _evaluate(
-                trial, src, grid, tree, target, moved_n, dist_n, idx_n, max_d
+                trial, src, grid, tree, target, moved_n, dist_n, idx_n, max_d, cache
             )
             if accelerated and not energy_n <= energy:  # safeguard: the plain step
                 n_hist = 0
                 has_last = False
                 trial = plain
                 fit_n, rmse_n, energy_n = _evaluate(
-                    trial, src, grid, tree, target, moved_n, dist_n, idx_n, max_d
+                    trial, src, grid, tree, target, moved_n, dist_n, idx_n, max_d, cache
                 )
                 accelerated = False
             n_iter += 1
@@ -691,9 +782,11 @@ class CompiledTarget:
         size = pts.max(axis=0) + padding - origin
         cell = max(cell, float(np.prod(size) / max_cells) ** (1.0 / 3.0))
         dims = np.maximum(np.ceil(size / cell).astype(np.int64), 1)
-        start, lists, near = _build_grid(origin, cell, dims, band, self.tree, pts)
+        start, lists, near, limits = _build_grid(origin, cell, dims, band, self.tree, pts)
+        inverse = np.empty(len(pts), dtype=np.int64)
+        inverse[self.tree[1]] = np.arange(len(pts))
         self.cell = cell
-        self.grid = (origin, 1.0 / cell, dims, start, lists, near)
+        self.grid = (origin, 1.0 / cell, dims, start, lists, near, limits, inverse)
 
     def nearest(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distances (n,) and indices (n,) of the nearest target point of every row of
@@ -701,7 +794,7 @@ class CompiledTarget:
         q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
         dist, idx = np.empty(len(q)), np.empty(len(q), dtype=np.int64)
         if len(q):
-            _nearest(q, self.grid, self.tree, dist, idx)
+            _nearest(q, self.grid, self.tree, dist, idx, *_no_cache())
         return dist, idx
 
     def icp(self, source: np.ndarray, config: ICPConfig, init: np.ndarray) -> ICPResult:
@@ -718,6 +811,7 @@ class CompiledTarget:
             float(config.relative_fitness),
             float(config.relative_rmse),
             int(config.anderson),
+            REMEMBER,
         )
         return ICPResult(
             pose, float(fit), float(rmse), int(n_iter), bool(converged), math.sqrt(energy), dist
