@@ -27,9 +27,8 @@ neighbours are compiled too, and stay exact:
   radius minus its distance to the remembered neighbour, the neighbour is still the
   nearest (triangle inequality) and no search is made. Late ICP iterations move points
   by fractions of a millimetre, so most of their passes cost one distance per point:
-  a pass at a converged pose 0.16 ms against 0.85 ms for 5000 points on Agne, scores
-  1.04-1.33x faster (session 11; ``python benchmarks/compiled_bench.py --only
-  remember``), the same results.
+  scores of the paper's audit states are 1.01-1.35x faster, with the same results
+  (session 11; ``python benchmarks/compiled_bench.py --only remember``).
 
 Only the per-point nearest-neighbour search runs in parallel (numba threads); every sum
 is sequential, so results do not depend on the number of threads. Ties (two target
@@ -42,7 +41,8 @@ Costs: compiling takes about a minute in a fresh environment; numba caches the m
 code (in ``__pycache__`` beside this file, or its user cache directory where that is
 read-only), after which loading takes about a second. Building the grid of
 a target cloud takes about a second (once per target; :func:`compiled_target` keeps the
-last few).
+last few); its memory is the lists plus 4 bytes per cell for the limits the remembered
+neighbours use (at most 16 MB).
 """
 
 from __future__ import annotations
