@@ -478,12 +478,9 @@ if numba is not None:
                 )
 
     @jit
-    def _no_cache():
-        return np.empty((0, 3)), np.empty(0, dtype=np.int64), np.empty(0)
-
-    @jit
     def _new_cache(n):
-        """A cache of :func:`_nearest_one` for n points, empty (every point searched)."""
+        """A cache of :func:`_nearest_one` for n points, empty (every point searched);
+        n = 0 for no cache."""
         return np.empty((n, 3)), np.zeros(n, dtype=np.int64), np.zeros(n)
 
     # ------------------------------------------------------------------- ICP pieces
@@ -794,7 +791,7 @@ class CompiledTarget:
         q = np.ascontiguousarray(queries, dtype=np.float64).reshape(-1, 3)
         dist, idx = np.empty(len(q)), np.empty(len(q), dtype=np.int64)
         if len(q):
-            _nearest(q, self.grid, self.tree, dist, idx, *_no_cache())
+            _nearest(q, self.grid, self.tree, dist, idx, *_new_cache(0))
         return dist, idx
 
     def icp(self, source: np.ndarray, config: ICPConfig, init: np.ndarray) -> ICPResult:
