@@ -31,12 +31,20 @@ import dataclasses
 import time
 
 import numpy as np
-from env_step import REFERENCE_MS, Options, _child, _env, _replay, _sequences, agreement
+from env_step import (
+    REFERENCE_MS,
+    Options,
+    _child,
+    _env,
+    _replay,
+    _sequences,
+    agreement,
+    audit_actions,
+)
 
 from assemblerl.assembly.state import AssemblyState
 from assemblerl.env.assembly_env import AssemblyEnv
 from assemblerl.geometry import compiled
-from assemblerl.oracle import split_actions
 from assemblerl.presets import SHORT_NAMES
 from assemblerl.reward.scoring import CloudScorer
 
@@ -50,9 +58,7 @@ def _states(env: AssemblyEnv, opts: Options) -> list[AssemblyState]:
         for depth, action in enumerate(seq):
             _replay(env, seq[:depth])
             assert env.state is not None
-            wrong = split_actions(env.ground_truth, env.state)[1]
-            picks = rng.choice(wrong, min(opts.n_wrong, len(wrong)), replace=False)
-            states += [_child(env, int(a)) for a in [action, *picks]]
+            states += [_child(env, a) for a in audit_actions(env, env.state, action, rng, opts)]
     return states
 
 

@@ -122,6 +122,16 @@ def _child(env: AssemblyEnv, action: int) -> AssemblyState:
     return env.state.apply(f, decode(action, f.n_parts, f.sites_per_part))[0]
 
 
+def audit_actions(
+    env: AssemblyEnv, state: AssemblyState, action: int, rng: np.random.Generator, opts: Options
+) -> list[int]:
+    """The audit's actions at ``state``: the correct ``action`` first, then
+    ``opts.n_wrong`` distinct wrong attaching actions drawn by ``rng``."""
+    wrong = split_actions(env.ground_truth, state)[1]
+    picks = rng.choice(wrong, min(opts.n_wrong, len(wrong)), replace=False)
+    return [action, *(int(w) for w in picks)]
+
+
 def _sequences(env: AssemblyEnv, opts: Options) -> list[list[int]]:
     env.reset(seed=0)
     assert env.state is not None
@@ -139,9 +149,7 @@ def time_steps(env: AssemblyEnv, sequences: list[list[int]], opts: Options) -> d
         for depth, action in enumerate(seq):
             _replay(env, seq[:depth])
             assert env.state is not None
-            wrong = split_actions(env.ground_truth, env.state)[1]
-            picks = rng.choice(wrong, min(opts.n_wrong, len(wrong)), replace=False)
-            for a in [action, *(int(w) for w in picks)]:
+            for a in audit_actions(env, env.state, action, rng, opts):
                 for _ in range(opts.repeat):
                     _replay(env, seq[:depth])
                     child = _child(env, a)
@@ -323,9 +331,7 @@ def agreement(
         assert state is not None
         parents = fast.score(state), ref.score(state)
         for action in seq:
-            wrong = split_actions(env.ground_truth, state)[1]
-            picks = rng.choice(wrong, min(opts.n_wrong, len(wrong)), replace=False)
-            for a in [action, *(int(w) for w in picks)]:
+            for a in audit_actions(env, state, action, rng, opts):
                 child = state.apply(f, decode(a, f.n_parts, f.sites_per_part))[0]
                 wall, cpu = time.perf_counter(), time.process_time()
                 reference = ref.score(child)
