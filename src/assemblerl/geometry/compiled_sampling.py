@@ -1,9 +1,8 @@
 """Surface sampling compiled with numba: the points of
 :meth:`~assemblerl.geometry.sampling.FaceTable.draw`, bitwise, faster.
 
-Measured (session 11): a 5000-point draw of one paper mesh 0.11-0.15 ms against 0.8-1.2
-ms; a whole P^t of the audit states (random numbers, split among the parts and their
-poses included) 0.35-0.85 ms against 1.2-2.9 ms, 2.6-3.4x (``python
+Measured (session 11): a whole P^t of the paper's audit states (random numbers, split
+among the parts and their poses included) 0.35-0.85 ms against 1.2-2.9 ms, 2.6-3.4x (``python
 benchmarks/compiled_bench.py --only sampling``, which also checks every cloud is the
 same).
 
