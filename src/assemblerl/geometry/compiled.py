@@ -30,8 +30,9 @@ neighbours are compiled too, and stay exact:
   scores of the paper's audit states are 1.01-1.35x faster, with the same results
   (session 11; ``python benchmarks/compiled_bench.py --only remember``).
 
-Only the per-point nearest-neighbour search runs in parallel (numba threads); every sum
-is sequential, so results do not depend on the number of threads. Ties (two target
+Only the KD-tree searches of points off the grid run in parallel (numba threads, when
+a pass has many); every sum is sequential, so results do not depend on the number of
+threads. Ties (two target
 points at exactly the same distance) may be broken differently than by pykdtree, as
 with cKDTree; distances are the same. On a flat valley of the ICP objective (a board
 sliding on its face) a difference in the last bit can move the iteration at which the
@@ -68,6 +69,10 @@ LEAF_SIZE = 12
 """Points per KD-tree leaf."""
 MAX_CANDIDATES = 4096
 """A grid cell with more candidates than this is left to the KD-tree."""
+PARALLEL_SEARCHES = 256
+"""A nearest-neighbour pass with at least this many KD-tree searches (points off the
+grid) spreads them over numba's threads; fewer run in the calling thread (starting the
+threads costs tens of microseconds, about a hundred searches' worth)."""
 REMEMBER = True
 """Whether the ICP loop remembers every point's nearest neighbour between its passes
 (see the module docstring). Speed only: results are the same either way (read at each
@@ -379,107 +384,130 @@ if numba is not None:
                 )
         return start, lists, counts >= 0, limits
 
-    @jit_inline
-    def _nearest_one(
-        i, moved, grid, tree, best_d2, best_i, snode, sdist, dist, idx, ref, ref_t, ref_lb
-    ):
-        """Exact nearest target point of moved[i] into dist[i], idx[i] (original index).
+    @jit
+    def _nearest(moved, grid, tree, dist, idx, ref, ref_t, ref_lb):
+        """Exact nearest target point of every row of ``moved`` into dist, idx (original
+        indices), with the per-point cache ``ref``, ``ref_t``, ``ref_lb`` (empty arrays
+        for none; passed as arrays, not a tuple: numba's parallel loops did not write
+        through a tuple).
 
-        The cache (empty arrays for none): for every point, where it was last searched
-        (``ref``), its nearest target point then (``ref_t``, tree order) and a distance
-        ``lb`` from ``ref`` within which no other target point lies (``ref_lb``, 0 when
-        unset: the second nearest in the cell's list or the cell's limit, whichever is
-        closer; the second nearest by the KD-tree off the grid). A point that moved by
-        ``m`` from ``ref`` and is within ``lb - m`` of that target point still has it as
-        its nearest (triangle inequality), so its distance is computed without a search;
-        the distance is the same expression as a search's, so results do not change.
-        """
+        The cache: for every point, where it was last searched (``ref``), its nearest
+        target point then (``ref_t``, tree order) and a distance ``lb`` from ``ref``
+        within which no other target point lies (``ref_lb``, 0 when unset: the second
+        nearest in the cell's list or the cell's limit, whichever is closer; the second
+        nearest by the KD-tree off the grid). A point that moved by ``m`` from ``ref``
+        and is within ``lb - m`` of that target point still has it as its nearest
+        (triangle inequality), so its distance is computed without a search; the
+        distance is the same expression as a search's, so results do not change.
+
+        One sequential pass answers the remembered points and the points on the grid;
+        the rest take the KD-tree (:func:`_search_far`), in parallel when there are
+        ``PARALLEL_SEARCHES`` or more. Why the pass is written out in this loop rather
+        than as an inlined per-point function: that form, with its early returns, ran
+        about 5x slower sequentially (numba kept per-point reference counting of the
+        grid's arrays), and the scan keeps the second nearest without a branch
+        (``min``/``max`` give the same values as the branches, without their
+        mispredictions); session 12 measured the ICP loop 1.0-2.2x faster so, with the
+        same results."""
         origin, inv_h, dims, start, lists, near, limits, inverse = grid
-        cached = ref_lb.shape[0] > 0
         pts, perm = tree[0], tree[1]
-        p0, p1, p2 = moved[i, 0], moved[i, 1], moved[i, 2]
-        if cached and ref_lb[i] > 0.0:
-            x = p0 - ref[i, 0]
-            y = p1 - ref[i, 1]
-            z = p2 - ref[i, 2]
-            m = math.sqrt(x * x + y * y + z * z)
-            t = ref_t[i]
-            x = p0 - pts[t, 0]
-            y = p1 - pts[t, 1]
-            z = p2 - pts[t, 2]
-            d = math.sqrt(x * x + y * y + z * z)
-            if d + m + 1e-12 <= ref_lb[i]:  # the margin covers the rounding of d and m
-                dist[i] = d
-                idx[i] = perm[t]
-                return
-        fx = math.floor((p0 - origin[0]) * inv_h)
-        fy = math.floor((p1 - origin[1]) * inv_h)
-        fz = math.floor((p2 - origin[2]) * inv_h)
-        if 0.0 <= fx < dims[0] and 0.0 <= fy < dims[1] and 0.0 <= fz < dims[2]:
-            cell = (int(fx) * dims[1] + int(fy)) * dims[2] + int(fz)
-            if near[cell]:
-                best = np.inf
-                second = np.inf
-                arg = -1
-                for j in range(start[cell], start[cell + 1]):
-                    t = lists[j]
-                    x = p0 - pts[t, 0]
-                    y = p1 - pts[t, 1]
-                    z = p2 - pts[t, 2]
-                    d2 = x * x + y * y + z * z
-                    if d2 < best:
-                        second = best
-                        best = d2
-                        arg = t
-                    elif d2 < second:
-                        second = d2
-                dist[i] = math.sqrt(best)
-                idx[i] = perm[arg]
-                if cached:
-                    ref[i, 0], ref[i, 1], ref[i, 2] = p0, p1, p2
-                    ref_t[i] = arg
-                    ref_lb[i] = min(math.sqrt(second), np.float64(limits[cell]))
-                return
+        cached = ref_lb.shape[0] > 0
+        n = moved.shape[0]
+        far = np.empty(n, dtype=np.int64)
+        n_far = 0
+        for i in range(n):
+            p0, p1, p2 = moved[i, 0], moved[i, 1], moved[i, 2]
+            if cached and ref_lb[i] > 0.0:
+                x = p0 - ref[i, 0]
+                y = p1 - ref[i, 1]
+                z = p2 - ref[i, 2]
+                m = math.sqrt(x * x + y * y + z * z)
+                t = ref_t[i]
+                x = p0 - pts[t, 0]
+                y = p1 - pts[t, 1]
+                z = p2 - pts[t, 2]
+                d = math.sqrt(x * x + y * y + z * z)
+                if d + m + 1e-12 <= ref_lb[i]:  # the margin covers the rounding of d and m
+                    dist[i] = d
+                    idx[i] = perm[t]
+                    continue
+            fx = math.floor((p0 - origin[0]) * inv_h)
+            fy = math.floor((p1 - origin[1]) * inv_h)
+            fz = math.floor((p2 - origin[2]) * inv_h)
+            if 0.0 <= fx < dims[0] and 0.0 <= fy < dims[1] and 0.0 <= fz < dims[2]:
+                cell = (int(fx) * dims[1] + int(fy)) * dims[2] + int(fz)
+                if near[cell]:
+                    best = np.inf
+                    second = np.inf
+                    arg = -1
+                    for j in range(start[cell], start[cell + 1]):
+                        t = lists[j]
+                        x = p0 - pts[t, 0]
+                        y = p1 - pts[t, 1]
+                        z = p2 - pts[t, 2]
+                        d2 = x * x + y * y + z * z
+                        second = min(second, max(best, d2))
+                        if d2 < best:
+                            best = d2
+                            arg = t
+                    dist[i] = math.sqrt(best)
+                    idx[i] = perm[arg]
+                    if cached:
+                        ref[i, 0], ref[i, 1], ref[i, 2] = p0, p1, p2
+                        ref_t[i] = arg
+                        ref_lb[i] = min(math.sqrt(second), np.float64(limits[cell]))
+                    continue
+            far[n_far] = i
+            n_far += 1
+        if n_far >= PARALLEL_SEARCHES:
+            _search_far_parallel(far[:n_far], moved, tree, inverse, dist, idx, ref, ref_t, ref_lb)
+        elif n_far > 0:
+            _search_far(0, n_far, far, moved, tree, inverse, dist, idx, ref, ref_t, ref_lb)
+
+    @jit
+    def _search_far(lo, hi, far, moved, tree, inverse, dist, idx, ref, ref_t, ref_lb):
+        """KD-tree searches of the points ``far[lo:hi]`` of :func:`_nearest` (the two
+        nearest when there is a cache, for its radius)."""
+        cached = ref_lb.shape[0] > 0
         k = 2 if cached and tree[0].shape[0] > 1 else 1
-        _knn(p0, p1, p2, k, np.inf, tree, best_d2, best_i, snode, sdist)
-        dist[i] = math.sqrt(best_d2[0])
-        idx[i] = best_i[0]
-        if cached:
-            ref_lb[i] = 0.0
-            if k == 2:
-                ref[i, 0], ref[i, 1], ref[i, 2] = p0, p1, p2
-                ref_t[i] = inverse[best_i[0]]
-                ref_lb[i] = math.sqrt(best_d2[1])
+        best_d2, best_i, snode, sdist = _search_buffers()
+        for f in range(lo, hi):
+            i = far[f]
+            p0, p1, p2 = moved[i, 0], moved[i, 1], moved[i, 2]
+            _knn(p0, p1, p2, k, np.inf, tree, best_d2, best_i, snode, sdist)
+            dist[i] = math.sqrt(best_d2[0])
+            idx[i] = best_i[0]
+            if cached:
+                ref_lb[i] = 0.0
+                if k == 2:
+                    ref[i, 0], ref[i, 1], ref[i, 2] = p0, p1, p2
+                    ref_t[i] = inverse[best_i[0]]
+                    ref_lb[i] = math.sqrt(best_d2[1])
 
     @jit_parallel
-    def _nearest(moved, grid, tree, dist, idx, ref, ref_t, ref_lb):
-        """Exact nearest target points of all rows of ``moved`` (parallel over chunks),
-        with the per-point cache of :func:`_nearest_one` (empty arrays for none; passed
-        as arrays, not a tuple: numba's parallel loops did not write through a tuple)."""
-        n = moved.shape[0]
+    def _search_far_parallel(far, moved, tree, inverse, dist, idx, ref, ref_t, ref_lb):
+        """:func:`_search_far` of all of ``far`` in chunks over numba's threads (each
+        point is answered on its own, so results do not depend on the threads)."""
+        n = far.shape[0]
         chunks = 8
         for c in prange(chunks):
-            best_d2, best_i, snode, sdist = _search_buffers()
-            for i in range(c * n // chunks, (c + 1) * n // chunks):
-                _nearest_one(
-                    i,
-                    moved,
-                    grid,
-                    tree,
-                    best_d2,
-                    best_i,
-                    snode,
-                    sdist,
-                    dist,
-                    idx,
-                    ref,
-                    ref_t,
-                    ref_lb,
-                )
+            _search_far(
+                c * n // chunks,
+                (c + 1) * n // chunks,
+                far,
+                moved,
+                tree,
+                inverse,
+                dist,
+                idx,
+                ref,
+                ref_t,
+                ref_lb,
+            )
 
     @jit
     def _new_cache(n):
-        """A cache of :func:`_nearest_one` for n points, empty (every point searched);
+        """A cache of :func:`_nearest` for n points, empty (every point searched);
         n = 0 for no cache."""
         return np.empty((n, 3)), np.zeros(n, dtype=np.int64), np.zeros(n)
 
