@@ -114,25 +114,51 @@ def test_results_do_not_depend_on_the_thread_count(board, target):
 def test_remembered_neighbours_stay_exact(board, target, step):
     # queries near the surface (grid cells) and far from it (KD-tree) walk in small,
     # medium and large steps; with the per-point memory every pass must still return
-    # pykdtree's distances bitwise, and small steps must be answered from memory
+    # pykdtree's distances bitwise, and small steps must be answered from memory, far
+    # points included (from their kept nearest target points)
     rng = np.random.default_rng(7)
     n = 3000
     queries = board[rng.integers(0, len(board), n)] + rng.normal(0.0, 0.004, (n, 3))
-    queries[::10] += np.array([0.0, 0.0, 0.5])  # off the grid's band
+    far = np.zeros(n, dtype=bool)
+    far[::10] = True
+    queries[far] += np.array([0.0, 0.0, 0.5])  # off the grid's band
     tree = PointTree(board)
-    ref, ref_t, ref_lb = compiled._new_cache(n)
+    cache = compiled._new_cache(n)
+    ref, ref_lb, far_r = cache[0], cache[2], cache[4]
     dist, idx = np.empty(n), np.empty(n, dtype=np.int64)
-    answered_from_memory = 0
+    from_memory = np.zeros(n, dtype=int)
     for _ in range(6):
         before = ref.copy()
-        compiled._nearest(queries, target.grid, target.tree, dist, idx, ref, ref_t, ref_lb)
-        answered_from_memory += int(np.sum(np.all(ref == before, axis=1)))
+        compiled._nearest(queries, target.grid, target.tree, dist, idx, *cache)
+        from_memory += np.all(ref == before, axis=1)
         assert np.array_equal(dist, tree.query(queries, k=1)[0])
         assert np.array_equal(np.linalg.norm(queries - board[idx], axis=1), dist)
         queries = queries + rng.normal(0.0, step, queries.shape)
     if step <= 1e-3:
-        assert answered_from_memory > n  # most points, most passes
+        assert from_memory.sum() > n  # most points, most passes
+    if step <= 1e-5:  # far ones too, by their kept neighbours (thin shells at 0.5 m)
+        assert from_memory[far].sum() > 3 * far.sum()
     assert np.all(ref_lb > 0.0)  # every point remembered (grid and KD-tree alike)
+    assert np.all(far_r[far] > 0.0)  # and the far ones keep their nearest
+
+
+def test_kept_far_neighbours_are_the_nearest_ones(board, target):
+    # a far point keeps its FAR_NEIGHBOURS nearest target points, nearest first, and the
+    # distance of the last; a target smaller than that keeps all of it (radius inf)
+    queries = board[:50] + np.array([0.0, 0.0, 0.5])
+    cache = compiled._new_cache(len(queries))
+    dist, idx = np.empty(len(queries)), np.empty(len(queries), dtype=np.int64)
+    compiled._nearest(queries, target.grid, target.tree, dist, idx, *cache)
+    k = compiled.FAR_NEIGHBOURS
+    expected_d, expected_i = PointTree(board).query(queries, k=k)
+    perm = target.tree[1]
+    assert np.array_equal(np.sort(perm[cache[3]], axis=1), np.sort(expected_i, axis=1))
+    assert np.array_equal(cache[4], expected_d[:, -1])
+    small = compiled.CompiledTarget(board[:5])
+    cache = compiled._new_cache(len(queries))
+    compiled._nearest(queries, small.grid, small.tree, dist, idx, *cache)
+    assert np.all(np.isinf(cache[4]))
+    assert np.array_equal(dist, PointTree(board[:5]).query(queries, k=1)[0])
 
 
 @pytest.mark.parametrize("seed", [0, 5])

@@ -69,6 +69,8 @@ LEAF_SIZE = 12
 """Points per KD-tree leaf."""
 MAX_CANDIDATES = 4096
 """A grid cell with more candidates than this is left to the KD-tree."""
+FAR_NEIGHBOURS = 8
+"""A point off the grid remembers this many nearest target points (see :func:`_nearest`)."""
 PARALLEL_SEARCHES = 256
 """A nearest-neighbour pass with at least this many KD-tree searches (points off the
 grid) spreads them over numba's threads; fewer run in the calling thread (starting the
@@ -333,10 +335,10 @@ if numba is not None:
 
     @jit
     def _search_buffers():
-        """Scratch arrays of one thread's 1- or 2-NN searches: best distances, best
-        indices, and the node and distance stacks."""
-        best_d2 = np.empty(2)
-        best_i = np.empty(2, dtype=np.int64)
+        """Scratch arrays of one thread's k-NN searches (k <= ``FAR_NEIGHBOURS``): best
+        distances, best indices, and the node and distance stacks."""
+        best_d2 = np.empty(FAR_NEIGHBOURS)
+        best_i = np.empty(FAR_NEIGHBOURS, dtype=np.int64)
         return best_d2, best_i, np.empty(STACK, dtype=np.int64), np.empty(STACK)
 
     @jit
@@ -385,11 +387,11 @@ if numba is not None:
         return start, lists, counts >= 0, limits
 
     @jit
-    def _nearest(moved, grid, tree, dist, idx, ref, ref_t, ref_lb):
+    def _nearest(moved, grid, tree, dist, idx, ref, ref_t, ref_lb, far_t, far_r):
         """Exact nearest target point of every row of ``moved`` into dist, idx (original
-        indices), with the per-point cache ``ref``, ``ref_t``, ``ref_lb`` (empty arrays
-        for none; passed as arrays, not a tuple: numba's parallel loops did not write
-        through a tuple).
+        indices), with the per-point cache ``ref``, ``ref_t``, ``ref_lb``, ``far_t``,
+        ``far_r`` (:func:`_new_cache`; empty arrays for none; arrays, not a tuple:
+        numba's parallel loops did not write through a tuple).
 
         The cache: for every point, where it was last searched (``ref``), its nearest
         target point then (``ref_t``, tree order) and a distance ``lb`` from ``ref``
@@ -399,6 +401,14 @@ if numba is not None:
         and is within ``lb - m`` of that target point still has it as its nearest
         (triangle inequality), so its distance is computed without a search; the
         distance is the same expression as a search's, so results do not change.
+
+        Far from the target that radius is thin (many target points lie at nearly the
+        same distance), so a point searched by the KD-tree also keeps its
+        ``FAR_NEIGHBOURS`` nearest target points (``far_t``, tree order) and the distance
+        of the last of them (``far_r``; 0 when unset): every other target point is at
+        least ``far_r`` from ``ref``, hence at least ``far_r - m`` from the point, so the
+        nearest of the kept ones is the nearest if it lies within ``far_r - m``. Late ICP
+        iterations move points by fractions of a millimetre, well within that margin.
 
         One sequential pass answers the remembered points and the points on the grid;
         the rest take the KD-tree (:func:`_search_far`), in parallel when there are
@@ -412,6 +422,7 @@ if numba is not None:
         origin, inv_h, dims, start, lists, near, limits, inverse = grid
         pts, perm = tree[0], tree[1]
         cached = ref_lb.shape[0] > 0
+        n_kept = min(FAR_NEIGHBOURS, pts.shape[0])
         n = moved.shape[0]
         far = np.empty(n, dtype=np.int64)
         n_far = 0
@@ -431,6 +442,23 @@ if numba is not None:
                     dist[i] = d
                     idx[i] = perm[t]
                     continue
+                if far_r[i] > 0.0:
+                    best = np.inf
+                    arg = -1
+                    for j in range(n_kept):
+                        t = far_t[i, j]
+                        x = p0 - pts[t, 0]
+                        y = p1 - pts[t, 1]
+                        z = p2 - pts[t, 2]
+                        d2 = x * x + y * y + z * z
+                        if d2 < best:
+                            best = d2
+                            arg = t
+                    d = math.sqrt(best)
+                    if d + m + 1e-12 <= far_r[i]:
+                        dist[i] = d
+                        idx[i] = perm[arg]
+                        continue
             fx = math.floor((p0 - origin[0]) * inv_h)
             fy = math.floor((p1 - origin[1]) * inv_h)
             fz = math.floor((p2 - origin[2]) * inv_h)
@@ -456,20 +484,23 @@ if numba is not None:
                         ref[i, 0], ref[i, 1], ref[i, 2] = p0, p1, p2
                         ref_t[i] = arg
                         ref_lb[i] = min(math.sqrt(second), np.float64(limits[cell]))
+                        far_r[i] = 0.0
                     continue
             far[n_far] = i
             n_far += 1
+        cache = (ref, ref_t, ref_lb, far_t, far_r)
         if n_far >= PARALLEL_SEARCHES:
-            _search_far_parallel(far[:n_far], moved, tree, inverse, dist, idx, ref, ref_t, ref_lb)
+            _search_far_parallel(far[:n_far], moved, tree, inverse, dist, idx, *cache)
         elif n_far > 0:
-            _search_far(0, n_far, far, moved, tree, inverse, dist, idx, ref, ref_t, ref_lb)
+            _search_far(0, n_far, far, moved, tree, inverse, dist, idx, *cache)
 
     @jit
-    def _search_far(lo, hi, far, moved, tree, inverse, dist, idx, ref, ref_t, ref_lb):
-        """KD-tree searches of the points ``far[lo:hi]`` of :func:`_nearest` (the two
-        nearest when there is a cache, for its radius)."""
-        cached = ref_lb.shape[0] > 0
-        k = 2 if cached and tree[0].shape[0] > 1 else 1
+    def _search_far(lo, hi, far, moved, tree, inverse, dist, idx, ref, ref_t, ref_lb, far_t, far_r):
+        """KD-tree searches of the points ``far[lo:hi]`` of :func:`_nearest` (with a
+        cache, of the ``FAR_NEIGHBOURS`` nearest, which it keeps)."""
+        n_target = tree[0].shape[0]
+        cached = ref_lb.shape[0] > 0 and n_target > 1
+        k = min(FAR_NEIGHBOURS, n_target) if cached else 1
         best_d2, best_i, snode, sdist = _search_buffers()
         for f in range(lo, hi):
             i = far[f]
@@ -478,14 +509,19 @@ if numba is not None:
             dist[i] = math.sqrt(best_d2[0])
             idx[i] = best_i[0]
             if cached:
-                ref_lb[i] = 0.0
-                if k == 2:
-                    ref[i, 0], ref[i, 1], ref[i, 2] = p0, p1, p2
-                    ref_t[i] = inverse[best_i[0]]
-                    ref_lb[i] = math.sqrt(best_d2[1])
+                ref[i, 0], ref[i, 1], ref[i, 2] = p0, p1, p2
+                ref_t[i] = inverse[best_i[0]]
+                ref_lb[i] = math.sqrt(best_d2[1])
+                for j in range(k):
+                    far_t[i, j] = inverse[best_i[j]]
+                # every target point not kept is at least the last kept one's distance
+                # away; when all are kept, none is left out
+                far_r[i] = math.sqrt(best_d2[k - 1]) if k < n_target else np.inf
 
     @jit_parallel
-    def _search_far_parallel(far, moved, tree, inverse, dist, idx, ref, ref_t, ref_lb):
+    def _search_far_parallel(
+        far, moved, tree, inverse, dist, idx, ref, ref_t, ref_lb, far_t, far_r
+    ):
         """:func:`_search_far` of all of ``far`` in chunks over numba's threads (each
         point is answered on its own, so results do not depend on the threads)."""
         n = far.shape[0]
@@ -503,13 +539,21 @@ if numba is not None:
                 ref,
                 ref_t,
                 ref_lb,
+                far_t,
+                far_r,
             )
 
     @jit
     def _new_cache(n):
         """A cache of :func:`_nearest` for n points, empty (every point searched);
         n = 0 for no cache."""
-        return np.empty((n, 3)), np.zeros(n, dtype=np.int64), np.zeros(n)
+        return (
+            np.empty((n, 3)),
+            np.zeros(n, dtype=np.int64),
+            np.zeros(n),
+            np.empty((n, FAR_NEIGHBOURS), dtype=np.int64),
+            np.zeros(n),
+        )
 
     # ------------------------------------------------------------------- ICP pieces
 
@@ -640,7 +684,7 @@ if numba is not None:
     @jit
     def _evaluate(pose, src, grid, tree, target, moved, dist, idx, max_d, cache):
         _transform(pose, src, moved)
-        _nearest(moved, grid, tree, dist, idx, cache[0], cache[1], cache[2])
+        _nearest(moved, grid, tree, dist, idx, *cache)
         return _stats(dist, max_d)
 
     @jit
