@@ -19,16 +19,32 @@ Then the compiled loop's remembered neighbours (``compiled.REMEMBER``): the same
 scored with and without, interleaved, 3 times each: median CPU ms per uncached score,
 their ratio, and whether every score (iterations, pose, distances) was bitwise the same.
 
+With ``--against REV`` (a git revision of this repository), a fourth table: the compiled
+ICP loop of REV's :mod:`assemblerl.geometry.compiled` against this checkout's, on the ICP
+calls that scoring the same states makes in both modes (recorded once, then replayed on
+both modules interleaved, ``--repeat`` times each): per furniture and mode, the calls,
+the sum of their fastest wall ms with each module, the ratio, and whether every result
+(pose, distances, iterations) was bitwise the same. It measures a change to the compiled
+loops with everything else held fixed.
+
 Run: ``python benchmarks/compiled_bench.py [--furniture liden ...] [--wrong 1]
-[--only sampling|remember|icp]``. The first run in a fresh environment compiles the loops (about
-a minute; cached after).
+[--only sampling|remember|icp|against] [--against REV [--repeat 3]]``. The first run in a
+fresh environment compiles the loops (about a minute; cached after; REV's module is
+compiled once per revision, in ``~/.cache/assemblerl/compiled_at``).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import importlib.util
+import subprocess
+import sys
 import time
+from collections.abc import Iterator
+from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 from env_step import (
@@ -122,15 +138,112 @@ def remember(furniture: list[str], opts: Options, repeat: int = 3) -> None:
             )
 
 
+def module_at(rev: str) -> ModuleType:
+    """:mod:`assemblerl.geometry.compiled` as it was at git revision ``rev``, imported
+    under a name of its own (its numba cache beside it, so it compiles once)."""
+    root = Path(__file__).resolve().parents[1]
+    sha = subprocess.run(
+        ["git", "-C", str(root), "rev-parse", "--verify", f"{rev}^{{commit}}"],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
+    name = f"compiled_at_{sha[:12]}"
+    folder = Path.home() / ".cache" / "assemblerl" / "compiled_at" / sha[:12]
+    path = folder / f"{name}.py"
+    if not path.exists():
+        source = subprocess.run(
+            ["git", "-C", str(root), "show", f"{sha}:src/assemblerl/geometry/compiled.py"],
+            check=True,
+            capture_output=True,
+        ).stdout
+        folder.mkdir(parents=True, exist_ok=True)
+        partial = path.with_suffix(".part")
+        partial.write_bytes(source)
+        partial.replace(path)
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@contextlib.contextmanager
+def _recorded_icp_calls() -> Iterator[list[tuple]]:
+    """Every ``CompiledTarget.icp`` call made inside: (target points, source, config,
+    init)."""
+    calls: list[tuple] = []
+    icp = compiled.CompiledTarget.icp
+
+    def record(self, source, config, init):
+        calls.append((self.points, np.array(source), config, np.array(init)))
+        return icp(self, source, config, init)
+
+    compiled.CompiledTarget.icp = record
+    try:
+        yield calls
+    finally:
+        compiled.CompiledTarget.icp = icp
+
+
+def against(furniture: list[str], opts: Options, rev: str, repeat: int) -> None:
+    """The table of REV's compiled loop against this checkout's (module docstring)."""
+    old = module_at(rev)
+    print(f"compiled loop of {rev} (old) against this checkout's (new)")
+    print(f"{'furniture':<11}{'mode':<9}{'calls':>6}{'old ms':>8}{'new ms':>8}{'x':>6}{'same':>6}")
+    ratios = []
+    for short in furniture:
+        for mode in ("official", "robust"):
+            env = _env(SHORT_NAMES[short], mode)
+            with _recorded_icp_calls() as calls:
+                for state in _states(env, opts):
+                    env.scorer.evict(state)
+                    env.scorer.score(state)
+            wall = np.zeros((2, len(calls)))
+            same = True
+            for k, (points, source, config, init) in enumerate(calls):
+                targets = (old.compiled_target(points), compiled.compiled_target(points))
+                a, b = (t.icp(source, config, init) for t in targets)
+                same &= a.n_iterations == b.n_iterations
+                same &= np.array_equal(a.transformation, b.transformation)
+                same &= np.array_equal(a.distances, b.distances)
+                times: list[list[float]] = [[], []]
+                for _ in range(repeat):
+                    for j, target in enumerate(targets):
+                        start = time.perf_counter()
+                        target.icp(source, config, init)
+                        times[j].append(time.perf_counter() - start)
+                wall[:, k] = [min(t) for t in times]
+            slow, fast = 1e3 * wall.sum(axis=1)
+            ratios.append(slow / fast)
+            print(
+                f"{short:<11}{mode:<9}{len(calls):6d}{slow:8.1f}{fast:8.1f}{slow / fast:6.2f}"
+                f"{'yes' if same else 'NO':>6}",
+                flush=True,
+            )
+    print(f"x: {min(ratios):.2f}-{max(ratios):.2f}, median {np.median(ratios):.2f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--furniture", nargs="+", default=list(REFERENCE_MS))
     parser.add_argument("--wrong", type=int, default=1, help="wrong actions per state")
     parser.add_argument(
-        "--only", choices=("sampling", "remember", "icp"), help="one of the three tables"
+        "--only",
+        choices=("sampling", "remember", "icp", "against"),
+        help="one of the tables",
     )
+    parser.add_argument("--against", metavar="REV", help="git revision for the fourth table")
+    parser.add_argument("--repeat", type=int, default=3, help="replays of each call (--against)")
     args = parser.parse_args()
+    if args.only == "against" and not args.against:
+        parser.error("--only against needs --against REV")
     opts = Options(n_sequences=1, n_wrong=args.wrong, repeat=1, random_steps=0, modes=())
+    if args.against and args.only in (None, "against"):
+        against(args.furniture, opts, args.against, args.repeat)
+        if args.only == "against":
+            return
     if args.only in (None, "sampling"):
         sampling(args.furniture, opts)
     if args.only in (None, "remember"):
