@@ -1,4 +1,4 @@
-"""The ICP loops compiled with numba: the same results as the numpy code, 1.2-2.8x faster.
+"""The ICP loops compiled with numba: the numpy code's results, 2-3.7x faster per score.
 
 :func:`assemblerl.geometry.icp.icp` (and the coarse-to-fine stages of
 :mod:`assemblerl.geometry.refine`) run here when the ICP config's ``backend`` resolves to
@@ -28,22 +28,30 @@ neighbours are compiled too, and stay exact:
   nearest (triangle inequality) and no search is made. Late ICP iterations move points
   by fractions of a millimetre, so most of their passes cost one distance per point:
   scores of the paper's audit states are 1.01-1.35x faster, with the same results
-  (session 11; ``python benchmarks/compiled_bench.py --only remember``).
+  (session 11; ``python benchmarks/compiled_bench.py --only remember``). Far from the
+  target that radius is thin, so a point the KD-tree answered also keeps its
+  ``FAR_NEIGHBOURS`` nearest target points: the nearest of them is its nearest while
+  the point stays within the last one's distance minus its motion (session 12);
+* the pass over the points is one sequential loop; only the KD-tree searches run in
+  parallel, when a pass has many (see :func:`_nearest` for why it is written out as it
+  is). Session 12's rewrite of the pass (and the kept far neighbours) made the ICP loop
+  1.2-3.2x faster on the ICP calls of the audit states, every result bitwise the same
+  (``python benchmarks/compiled_bench.py --only against --against 72a1307 --wrong 2``).
 
-Only the KD-tree searches of points off the grid run in parallel (numba threads, when
-a pass has many); every sum is sequential, so results do not depend on the number of
-threads. Ties (two target
-points at exactly the same distance) may be broken differently than by pykdtree, as
-with cKDTree; distances are the same. On a flat valley of the ICP objective (a board
-sliding on its face) a difference in the last bit can move the iteration at which the
-stopping rule holds: ``benchmarks/compiled_bench.py`` prints how often that happened.
+Every sum is sequential and every point is answered on its own, so results do not
+depend on the number of threads. Ties (two target points at exactly the same distance)
+may be broken differently than by pykdtree, as with cKDTree; distances are the same. On
+a flat valley of the ICP objective (a board sliding on its face) a difference in the
+last bit can move the iteration at which the stopping rule holds:
+``benchmarks/compiled_bench.py`` prints how often that happened.
 
 Costs: compiling takes about a minute in a fresh environment; numba caches the machine
 code (in ``__pycache__`` beside this file, or its user cache directory where that is
 read-only), after which loading takes about a second. Building the grid of
 a target cloud takes about a second (once per target; :func:`compiled_target` keeps the
 last few); its memory is the lists plus 4 bytes per cell for the limits the remembered
-neighbours use (at most 16 MB).
+neighbours use (at most 16 MB); an ICP loop's memory of neighbours is about 100 bytes
+per source point.
 """
 
 from __future__ import annotations
@@ -408,17 +416,17 @@ if numba is not None:
         of the last of them (``far_r``; 0 when unset): every other target point is at
         least ``far_r`` from ``ref``, hence at least ``far_r - m`` from the point, so the
         nearest of the kept ones is the nearest if it lies within ``far_r - m``. Late ICP
-        iterations move points by fractions of a millimetre, well within that margin.
+        iterations move points by fractions of a millimetre, often within that margin.
 
         One sequential pass answers the remembered points and the points on the grid;
         the rest take the KD-tree (:func:`_search_far`), in parallel when there are
         ``PARALLEL_SEARCHES`` or more. Why the pass is written out in this loop rather
         than as an inlined per-point function: that form, with its early returns, ran
-        about 5x slower sequentially (numba kept per-point reference counting of the
-        grid's arrays), and the scan keeps the second nearest without a branch
-        (``min``/``max`` give the same values as the branches, without their
-        mispredictions); session 12 measured the ICP loop 1.0-2.2x faster so, with the
-        same results."""
+        several times slower sequentially (why, we did not establish; numba's reference
+        counting of the grid's arrays, kept per point, is our guess), and the scan
+        keeps the second nearest without a branch (``min``/``max`` give the same values
+        as the branches, without their mispredictions). Both, with the kept far
+        neighbours, are session 12's speed-up of the loop (module docstring)."""
         origin, inv_h, dims, start, lists, near, limits, inverse = grid
         pts, perm = tree[0], tree[1]
         cached = ref_lb.shape[0] > 0
