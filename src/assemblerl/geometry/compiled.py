@@ -1,4 +1,4 @@
-"""The ICP loops compiled with numba: the numpy code's results, 2-3.7x faster per score.
+"""The ICP loops compiled with numba: the numpy code's results, 1.7-3.7x faster per score.
 
 :func:`assemblerl.geometry.icp.icp` (and the coarse-to-fine stages of
 :mod:`assemblerl.geometry.refine`) run here when the ICP config's ``backend`` resolves to

@@ -70,7 +70,7 @@ class ICPConfig:
     its last search remembers only its 2 nearest target points when searched again."""
     backend: str = "auto"
     """Where the loop runs: ``"numpy"``, ``"numba"`` (the same loop compiled,
-    :mod:`assemblerl.geometry.compiled`, 2-3.7x faster per score) or ``"auto"`` (numba
+    :mod:`assemblerl.geometry.compiled`, 1.7-3.7x faster per score) or ``"auto"`` (numba
     when it can be imported). Same semantics and results, up to the last bits of the
     poses; on a flat valley that can move the stopping iteration (see the compiled
     module)."""

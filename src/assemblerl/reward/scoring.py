@@ -45,7 +45,7 @@ benchmark prints the table.
 ``fast=None`` gives the reference's decisions exactly, at the reference's cost.
 Whichever stages run, their ICP loops (and the voxel stage) run compiled with numba
 unless ``icp.backend`` says ``"numpy"`` (:mod:`assemblerl.geometry.compiled`: the same
-loops, 2-3.7x faster per score, results equal up to the last bits of the poses).
+loops, 1.7-3.7x faster per score, results equal up to the last bits of the poses).
 
 Scores are memoised by a canonical key (the set of connections; in ``official`` mode
 also the assembly's pose, which ICP starts from) in a bounded LRU cache: with fixed
