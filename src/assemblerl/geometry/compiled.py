@@ -81,8 +81,8 @@ FAR_NEIGHBOURS = 8
 """A point off the grid remembers this many nearest target points (see :func:`_nearest`)."""
 PARALLEL_SEARCHES = 256
 """A nearest-neighbour pass with at least this many KD-tree searches (points off the
-grid) spreads them over numba's threads; fewer run in the calling thread (starting the
-threads costs tens of microseconds, about a hundred searches' worth)."""
+grid) spreads them over numba's threads; fewer run in the calling thread, where they
+cost less than starting the threads would."""
 REMEMBER = True
 """Whether the ICP loop remembers every point's nearest neighbour between its passes
 (see the module docstring). Speed only: results are the same either way (read at each
