@@ -78,6 +78,16 @@ def _states(env: AssemblyEnv, opts: Options) -> list[AssemblyState]:
     return states
 
 
+def _same(a: object, b: object) -> bool:
+    """Whether two registrations (scores or ICP results) have the same iterations, pose
+    and distances, bitwise."""
+    return (
+        a.n_iterations == b.n_iterations
+        and np.array_equal(a.transformation, b.transformation)
+        and np.array_equal(a.distances, b.distances)
+    )
+
+
 def sampling(furniture: list[str], opts: Options, repeat: int = 5) -> None:
     """The sampling table (see the module docstring)."""
     print(f"{'furniture':<11}{'states':>7}{'numpy ms':>9}{'numba ms':>9}{'x':>6}{'same':>6}")
@@ -124,10 +134,7 @@ def remember(furniture: list[str], opts: Options, repeat: int = 3) -> None:
                             start = time.process_time()
                             scores[flag] = scorer.score(state)
                             cpu[flag].append(time.process_time() - start)
-                        a, b = scores[False], scores[True]
-                        same &= a.n_iterations == b.n_iterations
-                        same &= np.array_equal(a.transformation, b.transformation)
-                        same &= np.array_equal(a.distances, b.distances)
+                        same &= _same(scores[False], scores[True])
             finally:
                 compiled.REMEMBER = True
             slow, fast = 1e3 * np.median(cpu[False]), 1e3 * np.median(cpu[True])
@@ -204,10 +211,7 @@ def against(furniture: list[str], opts: Options, rev: str, repeat: int) -> None:
             same = True
             for k, (points, source, config, init) in enumerate(calls):
                 targets = (old.compiled_target(points), compiled.compiled_target(points))
-                a, b = (t.icp(source, config, init) for t in targets)
-                same &= a.n_iterations == b.n_iterations
-                same &= np.array_equal(a.transformation, b.transformation)
-                same &= np.array_equal(a.distances, b.distances)
+                same &= _same(*(t.icp(source, config, init) for t in targets))
                 times: list[list[float]] = [[], []]
                 for _ in range(repeat):
                     for j, target in enumerate(targets):
