@@ -3,6 +3,7 @@ on a machine without them, never silently pass)."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -25,6 +26,20 @@ PAPER_NAMES = [
 ]
 
 needs_shared = pytest.mark.skipif(not PAPER.is_dir(), reason="../shared/furniture not present")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _sb3_logs_in_tmp(tmp_path_factory):
+    """Stable-baselines3 models learning without a configured logger make a folder
+    ``SB3-<date>`` under the system's temporary directory and leave it there; with
+    ``SB3_LOGDIR`` set they use that folder instead, here one that pytest cleans up."""
+    previous = os.environ.get("SB3_LOGDIR")
+    os.environ["SB3_LOGDIR"] = str(tmp_path_factory.mktemp("sb3_logs"))
+    yield
+    if previous is None:
+        os.environ.pop("SB3_LOGDIR", None)
+    else:
+        os.environ["SB3_LOGDIR"] = previous
 
 
 @pytest.fixture(scope="session")

@@ -38,9 +38,11 @@ def assemble_command(
         bool, typer.Option(help="Most likely actions (else sampled ones).")
     ] = True,
 ) -> None:
-    """Play one episode of a trained policy and write its assembly plan (plan.json),
-    one picture per step (steps/), all steps in one image (steps.png), the reward and
-    the two measures per step (measures.png) and the training curves (training.png)."""
+    """Play one episode of a trained policy; write its assembly plan and pictures.
+
+    Writes the plan (plan.json), one picture per step (steps/), all steps in one image
+    (steps.png), the reward and the two measures per step (measures.png) and the
+    training curves (training.png)."""
     import torch
 
     from assemblerl.plan import make_plan, write_plan
