@@ -23,6 +23,11 @@ candidates (all from the registered clouds, no ground truth):
   closer;
 * ``mratio``: the new part's median distance to P^T over the median of the other parts'
   medians (is it placed worse than the assembly it joins?);
+* ``count``: the number of target points only the new part explains (check 3's
+  numerator) over the number P^T has on a surface of the new part's area (its area
+  share times the size of P^T): a share of the part's own size rather than of the
+  target points near it, so a small part is not judged by the large ones it touches
+  (audits saved before this measure existed carry no areas and skip it);
 * ``refined``: the new part's median distance to P^T (over D) after a rigid ICP of its
   points alone onto P^T (pairs within check 1's far distance, at most
   ``REFINE_ITERATIONS`` steps): the site frames leave correct parts up to ~2 cm off
@@ -82,6 +87,9 @@ def features(step: AuditStep, config: PlusConfig) -> dict[str, float]:
         out["nearest"] = float(np.mean(to_mine[near] < to_others[near]))
         capped_all = np.minimum(np.minimum(to_mine[near], to_others[near]), radius)
         out["dratio"] = float(np.mean(capped_all) / np.mean(np.minimum(to_others[near], radius)))
+    if step.area_share:
+        explained = np.sum(near & (to_others >= radius))
+        out["count"] = float(explained / (len(target) * step.area_share))
     other_medians = [
         np.median(score.part_distances(int(q))) for q in np.unique(score.labels[~mine])
     ]

@@ -33,13 +33,21 @@ def _board(x0: float, n: int = 400) -> np.ndarray:
     return np.column_stack([x0 + u.ravel(), v.ravel(), np.zeros(u.size)])
 
 
-def _step(first: np.ndarray, second: np.ndarray, target: np.ndarray, correct: bool) -> AuditStep:
+def _step(
+    first: np.ndarray,
+    second: np.ndarray,
+    target: np.ndarray,
+    correct: bool,
+    area_share: float | None = None,
+) -> AuditStep:
     points = np.vstack([first, second]).astype(np.float32)
     labels = np.repeat([0, 1], [len(first), len(second)]).astype(np.int16)
     dist = np.zeros(len(points), dtype=np.float32)
     measures = Measures(0.0, 0, 0.0, 0.0, len(points), len(target))
     score = Score(measures, np.eye(4), dist, labels, 0, points=points, target=target)
-    return AuditStep("assemblerl-plus", 0, 1, correct, 5.0, 0.0, 0, score, None, 1, 1.0)
+    return AuditStep(
+        "assemblerl-plus", 0, 1, correct, 5.0, 0.0, 0, score, None, 1, 1.0, area_share
+    )
 
 
 def test_features_of_a_new_board_and_of_a_duplicate(plus_checks):
@@ -55,6 +63,24 @@ def test_features_of_a_new_board_and_of_a_duplicate(plus_checks):
     # a board on top of the first explains nothing new and brings no target point closer
     assert all(dup[f"gain@{c}"] == 0.0 for c in plus_checks.GAIN_COVERS)
     assert dup["dratio"] == pytest.approx(1.0)
+
+
+def test_count_is_a_share_of_the_parts_own_size(plus_checks):
+    left, right = _board(0.0), _board(1.0)
+    target = np.vstack([left, right])
+    config = PlusConfig()
+    # the second board is half the furniture's surface: P^T has 400 points on it, and
+    # it alone explains all 400
+    new = plus_checks.features(_step(left, right, target, True, area_share=0.5), config)
+    assert new["count"] == 1.0
+    # the same board judged as if it were a fifth of the surface explains 2.5 times the
+    # points such a part would have
+    small = plus_checks.features(_step(left, right, target, True, area_share=0.2), config)
+    assert small["count"] == pytest.approx(2.5)
+    dup = plus_checks.features(_step(left, left.copy(), target, False, area_share=0.5), config)
+    assert dup["count"] == 0.0
+    # audits saved without areas skip the measure
+    assert "count" not in plus_checks.features(_step(left, right, target, True), config)
 
 
 def test_refined_median_undoes_a_small_offset_only(plus_checks):

@@ -298,6 +298,7 @@ def test_audit_table(mode, name):
 
     steps = audit_furniture(name, ["assemblerl", "assemblerl-plus"], mode, PAPER)
     paper, plus = summarize(name, mode, steps)
+    assert all(0.0 < s.area_share < 1.0 for s in steps if s.attached is not None)
     assert (paper.reward_name, plus.reward_name) == ("assemblerl", "assemblerl-plus")
     for summary, expected in zip((paper, plus), AUDIT[mode][name], strict=True):
         counts = (summary.accepted, summary.n_correct, summary.rejected, summary.n_wrong)

@@ -41,6 +41,8 @@ class AuditStep:
     """The score before the step."""
     attached: int | None = None
     scale: float = 1.0
+    area_share: float | None = None
+    """The attached part's share of the furniture's surface area (so of P^T's points)."""
 
     @property
     def agrees(self) -> bool:
@@ -88,6 +90,9 @@ def _play(env: AssemblyEnv, actions: Sequence[int]) -> list[tuple[float, dict]]:
             "attached": env.state.connections[-1].free if env.state.connections else None,
             "scale": env.scorer.scale,
         }
+        if extra["attached"] is not None:
+            areas = [part.area for part in env.furniture.parts]
+            extra["area_share"] = areas[extra["attached"]] / sum(areas)
         out.append((reward, {**info, **extra}))
         if terminated or truncated:
             break
@@ -166,6 +171,7 @@ def _record(name: str, order: int, depth: int, correct: bool, reward: float, inf
         info["previous"],
         info["attached"],
         info["scale"],
+        info.get("area_share"),
     )
 
 
