@@ -7,6 +7,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.error import ResetNeeded
 from gymnasium.utils.env_checker import check_env, data_equivalence
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
@@ -114,6 +115,25 @@ def test_wrong_and_invalid_steps(env):
     assert (reward, terminated, info["outcome"]) == (-10.0, True, "neither_assembled")
     with pytest.raises(InvalidActionError):
         env.step(env.n_actions)
+
+
+def test_actions_that_are_not_integers_are_refused():
+    env = AssemblyEnv("proc_table_s0", encoder="descriptor")
+    with pytest.raises(ResetNeeded, match=r"reset\(\) before step"):
+        env.step(0)
+    with pytest.raises(ResetNeeded, match="action_masks"):
+        env.action_masks()
+    env.reset(seed=0)
+    valid = int(np.flatnonzero(env.action_masks())[0])
+    # a float, a bool, text or a multi-element array is refused and changes nothing
+    for bad in (valid + 0.5, float(valid), True, str(valid), None, np.array([valid, valid])):
+        with pytest.raises(InvalidActionError, match="must be an integer"):
+            env.step(bad)
+    assert env.state.n_assembled == 1
+    # the integer forms SB3 and Gymnasium pass are taken
+    for good in (np.int64(valid), np.array(valid), np.array([valid])):
+        env.reset(seed=0)
+        assert env.step(good)[4]["outcome"] == "attached"
 
 
 def _outcome(env: AssemblyEnv, index: int) -> str:

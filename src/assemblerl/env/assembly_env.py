@@ -11,6 +11,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.error import ResetNeeded
 from scipy.spatial.transform import Rotation
 
 from assemblerl.assembly.actions import decode, n_actions
@@ -285,7 +286,7 @@ class AssemblyEnv(gym.Env):
 
     def action_masks(self) -> np.ndarray:
         """(n_actions,) bool: the actions that attach a part (for MaskablePPO)."""
-        assert self.state is not None, "call reset() first"
+        self._require_reset("action_masks")
         n, s = self.furniture.n_parts, self.furniture.sites_per_part
         return self.state.valid_mask(n, s)
 
@@ -310,8 +311,10 @@ class AssemblyEnv(gym.Env):
     def step(
         self, action: int | np.integer
     ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
-        assert self.state is not None, "call reset() first"
-        act = decode(int(action), self.furniture.n_parts, self.furniture.sites_per_part)
+        self._require_reset("step")
+        # decode checks the type: an int, a numpy integer or a 0-d / 1-element integer
+        # array (what SB3 and Gymnasium pass); a float or a bool is InvalidActionError
+        act = decode(action, self.furniture.n_parts, self.furniture.sites_per_part)
         state, outcome = self.state.apply(self.furniture, act)
         self._steps += 1
         last = state.complete or self._steps >= self.preset.max_steps
@@ -344,6 +347,10 @@ class AssemblyEnv(gym.Env):
         if terminated or truncated:
             info["is_success"] = bool(info["sr_a"])
         return self._observation(), float(result.reward), terminated, truncated, info
+
+    def _require_reset(self, what: str) -> None:
+        if self.state is None:
+            raise ResetNeeded(f"call reset() before {what}()")
 
     def _follow_registration(self, state: AssemblyState, score: Score) -> AssemblyState:
         """Official mode: after a step whose incorrectness is within ``n_th`` (the +5
