@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from assemblerl.env import AssemblyEnv
+from assemblerl.errors import UnknownFurnitureError
 from assemblerl.evaluation import evaluate_policy, run_episode
 from assemblerl.oracle import correct_sequences
 from assemblerl.training import (
@@ -16,6 +17,7 @@ from assemblerl.training import (
     FINAL_MODEL,
     RunDirectoryError,
     TrainConfig,
+    TrainConfigError,
     load_model,
     make_env_fn,
     read_metrics,
@@ -155,3 +157,134 @@ def test_cli_repeats_a_run_from_its_config_with_overrides(run_dir, tmp_path):
         app, ["train", "--config", config_file, "--set", "nope=1", "--out", str(tmp_path)]
     )
     assert bad.exit_code == 2 and "unknown config field 'nope'" in bad.output
+
+
+def test_config_fields_are_checked_by_type_and_range():
+    # numbers of the right kind are taken (numpy scalars and ints for floats included)
+    config = TrainConfig(seed=np.int64(3), learning_rate=1, masked=np.bool_(True))
+    assert (config.seed, config.learning_rate, config.masked) == (3, 1.0, True)
+    assert type(config.seed) is int and type(config.learning_rate) is float
+    bad = [
+        ({"steps": 1.5}, "'steps' must be an integer"),
+        ({"steps": True}, "'steps' must be an integer"),
+        ({"seed": "abc"}, "'seed' must be an integer"),
+        ({"furniture": 5}, "'furniture' must be str"),
+        ({"learning_rate": "abc"}, "'learning_rate' must be a finite number"),
+        ({"gamma": float("nan")}, "'gamma' must be a finite number"),
+        ({"masked": 1}, "'masked' must be true or false"),
+        ({"env_kwargs": 5}, "'env_kwargs' must be dict"),
+        ({"n_points": "many"}, "'n_points' must be an integer"),
+        ({"torch_threads": 0}, "torch_threads=0"),
+        ({"n_steps": 0}, "n_steps=0"),
+        ({"batch_size": 1}, r"batch_size \(1\)"),
+        ({"gamma": 1.5}, "gamma=1.5"),
+        ({"learning_rate": 0}, "learning_rate=0"),
+        ({"env_kwargs": {"bogus": 1}}, r"unknown AssemblyEnv arguments \['bogus'\]"),
+    ]
+    for fields, message in bad:
+        with pytest.raises(TrainConfigError, match=message):
+            TrainConfig(**fields)
+    # --set values are checked the same way (text that is not JSON stays text)
+    with pytest.raises(TrainConfigError, match="'learning_rate' must be a finite number"):
+        TrainConfig().with_overrides(["learning_rate=abc"])
+    with pytest.raises(TrainConfigError, match=r"'steps' must be an integer, got 1\.5"):
+        TrainConfig().with_overrides(["steps=1.5"])
+    assert TrainConfig().with_overrides(["n_points=null"]).n_points is None
+
+
+def test_config_file_contents_are_checked_and_the_file_named(tmp_path):
+    path = tmp_path / "config.json"
+    for text, message in [
+        ("5", "must be a JSON object"),
+        ("null", "must be a JSON object"),
+        ('{"steps": "abc"}', "'steps' must be an integer"),
+        ('{"env_kwargs": {"bogus": 1}}', "bogus"),
+        ('{"torch_threads": 0}', "torch_threads=0"),
+    ]:
+        path.write_text(text)
+        with pytest.raises(RunDirectoryError, match=message) as info:
+            TrainConfig.load(path)
+        assert str(path) in str(info.value)
+    path.write_bytes(b"\xc8\x00{")
+    with pytest.raises(RunDirectoryError, match="cannot read the run's config") as info:
+        TrainConfig.load(path)
+    assert str(path) in str(info.value)
+
+
+def test_bad_metrics_and_checkpoint_state_name_their_file(tmp_path):
+    (tmp_path / "metrics.csv").write_text("timesteps,wall_time\nabc,1\n")
+    with pytest.raises(RunDirectoryError, match=r"metrics\.csv"):
+        read_metrics(tmp_path)
+    TrainConfig(**TINY).save(tmp_path / "config.json")
+    state = tmp_path / CHECKPOINTS / "state.json"
+    state.parent.mkdir()
+    for text in (
+        '{"timesteps": 64, "wall_time": 1.0}',
+        "[1, 2]",
+        '{"model": "a.zip", "timesteps": "abc", "wall_time": 1.0}',
+    ):
+        state.write_text(text)
+        with pytest.raises(RunDirectoryError, match="not a checkpoint state") as info:
+            resume(tmp_path, progress_bar=False)
+        assert str(state) in str(info.value)
+
+
+def test_a_failing_train_writes_nothing(tmp_path):
+    with pytest.raises(UnknownFurnitureError):
+        train(TrainConfig(**{**TINY, "furniture": "nosuch"}), out=tmp_path, progress_bar=False)
+    with pytest.raises(ValueError, match="bogus"):
+        train(TrainConfig(**{**TINY, "registration": "bogus"}), out=tmp_path, progress_bar=False)
+    assert list(tmp_path.iterdir()) == []
+    # a folder that is not a run directory is not trained into
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    with pytest.raises(RunDirectoryError, match="not a run directory"):
+        train(TrainConfig(**TINY), run_dir=tmp_path / "mine", progress_bar=False)
+    assert [p.name for p in (tmp_path / "mine").iterdir()] == ["notes.txt"]
+
+
+def _copy(run_dir, tmp_path):
+    import shutil
+
+    copy = tmp_path / "runs" / run_dir.name
+    shutil.copytree(run_dir, copy)
+    return copy
+
+
+def _contents(folder):
+    return {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+@pytest.mark.slow
+def test_a_finished_run_is_left_as_it_is(run_dir, tmp_path):
+    copy = _copy(run_dir, tmp_path)
+    before = _contents(copy)
+    config = TrainConfig.load(copy / "config.json")
+    # another config with the same run name (registration is not in the name): refused,
+    # the finished run untouched
+    other = TrainConfig(**{**json.loads((copy / "config.json").read_text()), "n_points": 2500})
+    with pytest.raises(RunDirectoryError, match=r"another config \(differs in \['n_points'\]\)"):
+        train(other, out=copy.parent, progress_bar=False)
+    # the same config again, and a resume, have nothing to do
+    assert train(config, out=copy.parent, progress_bar=False) == copy
+    assert resume(copy, progress_bar=False) == copy
+    assert _contents(copy) == before
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("metrics", ["kept", "empty"])
+def test_resume_after_a_kill_at_the_last_checkpoint_finishes_the_run(run_dir, tmp_path, metrics):
+    # the run ends at its checkpoint (step 64) but was killed before the final model
+    copy = _copy(run_dir, tmp_path)
+    config = TrainConfig.load(copy / "config.json")
+    config.steps = 64
+    config.save(copy / "config.json")
+    (copy / FINAL_MODEL).unlink()
+    lines = (copy / "metrics.csv").read_text().splitlines(keepends=True)
+    kept = lines[:3] if metrics == "kept" else []  # the header and the rows at 32 and 64
+    (copy / "metrics.csv").write_text("".join(kept))
+    resume(copy, progress_bar=False)
+    assert (copy / FINAL_MODEL).is_file()
+    expected = [32, 64] if metrics == "kept" else [64]  # evaluated again when none is left
+    assert [r["timesteps"] for r in read_metrics(copy)] == expected
+    assert json.loads((copy / "summary.json").read_text())["timesteps"] == 64

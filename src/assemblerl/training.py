@@ -20,10 +20,15 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import inspect
 import json
+import math
+import numbers
 import os
 import tempfile
 import time
+import types
+import typing
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -37,6 +42,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 from assemblerl.env.assembly_env import AssemblyEnv
@@ -51,6 +57,7 @@ SUMMARY_FILE = "summary.json"
 BEST_MODEL = "best_model.zip"
 FINAL_MODEL = "final_model.zip"
 CHECKPOINTS = "checkpoints"
+STATE_FILE = "state.json"
 METRIC_FIELDS = (
     "timesteps",
     "wall_time",
@@ -65,6 +72,24 @@ METRIC_FIELDS = (
 
 class RunDirectoryError(AssemblerlError, ValueError):
     """A run directory (or a file in it) that cannot be read or resumed."""
+
+
+class TrainConfigError(AssemblerlError, ValueError):
+    """A :class:`TrainConfig` field of the wrong type or out of range (names the field)."""
+
+
+_AT_LEAST_ONE = (
+    "steps",
+    "n_envs",
+    "eval_every",
+    "checkpoint_every",
+    "n_steps",
+    "n_epochs",
+    "hidden",
+    "eval_episodes",
+    "torch_threads",
+)
+"""Integer fields that must be >= 1."""
 
 
 @dataclass
@@ -125,8 +150,40 @@ class TrainConfig:
     """Further :class:`~assemblerl.env.AssemblyEnv` arguments."""
 
     def __post_init__(self) -> None:
-        if self.steps < 1 or self.n_envs < 1 or self.eval_every < 1 or self.checkpoint_every < 1:
-            raise ValueError(f"steps, n_envs, eval_every and checkpoint_every must be >= 1: {self}")
+        hints = typing.get_type_hints(type(self))
+        for f in dataclasses.fields(self):
+            setattr(self, f.name, _checked(f.name, getattr(self, f.name), hints[f.name]))
+        low = [name for name in _AT_LEAST_ONE if getattr(self, name) < 1]
+        if low:
+            raise TrainConfigError(
+                "must be >= 1: " + ", ".join(f"{n}={getattr(self, n)!r}" for n in low)
+            )
+        # PPO's own asserts, said with the field names: advantages are normalised per
+        # minibatch, so a batch (and the rollout) needs at least two samples
+        if self.batch_size < 2 or self.n_steps * self.n_envs < 2:
+            raise TrainConfigError(
+                f"batch_size ({self.batch_size}) and n_steps * n_envs "
+                f"({self.n_steps * self.n_envs}) must be >= 2"
+            )
+        bounds = {
+            "learning_rate": self.learning_rate > 0,
+            "gamma": 0 < self.gamma <= 1,
+            "gae_lambda": 0 <= self.gae_lambda <= 1,
+            "clip_range": self.clip_range > 0,
+        }
+        bad = [name for name, ok in bounds.items() if not ok]
+        if bad:
+            raise TrainConfigError(
+                "out of range: "
+                + ", ".join(f"{n}={getattr(self, n)!r}" for n in bad)
+                + " (learning_rate and clip_range > 0, gamma in (0, 1], gae_lambda in [0, 1])"
+            )
+        accepted = set(inspect.signature(AssemblyEnv.__init__).parameters) - {"self"}
+        unknown = sorted(set(self.env_kwargs) - accepted)
+        if unknown:
+            raise TrainConfigError(
+                f"env_kwargs: unknown AssemblyEnv arguments {unknown}; valid: {sorted(accepted)}"
+            )
 
     @property
     def algorithm(self) -> str:
@@ -177,15 +234,53 @@ class TrainConfig:
 
     @classmethod
     def load(cls, path: Path) -> TrainConfig:
-        try:
-            data = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise RunDirectoryError(f"{path}: cannot read the run's config: {exc}") from exc
+        data = read_json(path, "the run's config")
+        if not isinstance(data, dict):
+            raise RunDirectoryError(f"{path}: a config must be a JSON object, got {data!r}")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
             raise RunDirectoryError(f"{path}: unknown config fields {unknown}")
-        return cls(**data)
+        try:
+            return cls(**data)
+        except TrainConfigError as exc:
+            raise RunDirectoryError(f"{path}: {exc}") from exc
+
+
+def _checked(name: str, value: Any, hint: Any) -> Any:
+    """``value`` of field ``name`` if it has the field's type (ints are taken for floats,
+    numpy scalars for Python ones), else :class:`TrainConfigError`."""
+    if typing.get_origin(hint) in (types.UnionType, typing.Union):
+        options = typing.get_args(hint)
+        if value is None and type(None) in options:
+            return None
+        hint = next(a for a in options if a is not type(None))
+    origin = typing.get_origin(hint) or hint
+    if origin is bool and isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (bool, np.bool_)):
+        pass  # a bool is not a number here
+    elif origin is int and isinstance(value, numbers.Integral):
+        return int(value)
+    elif origin is float and isinstance(value, numbers.Real) and math.isfinite(value):
+        return float(value)
+    elif origin is str and isinstance(value, str):
+        return value
+    elif origin is dict and isinstance(value, dict) and all(isinstance(k, str) for k in value):
+        return value
+    expected = {bool: "true or false", int: "an integer", float: "a finite number"}.get(
+        origin, getattr(origin, "__name__", str(origin))
+    )
+    raise TrainConfigError(f"config field {name!r} must be {expected}, got {value!r}")
+
+
+def read_json(path: Path, what: str) -> Any:
+    """The JSON in ``path``; :class:`RunDirectoryError` naming the file and ``what`` it
+    should hold when it is missing, unreadable, not UTF-8 or not JSON."""
+    try:
+        return json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RunDirectoryError(f"{path}: cannot read {what}: {exc}") from exc
 
 
 # --------------------------------------------------------------------------- files
@@ -219,12 +314,19 @@ def save_model(model: BaseAlgorithm, path: Path) -> None:
 
 
 def read_metrics(run_dir: Path) -> list[dict[str, float]]:
-    """Rows of ``metrics.csv`` as floats (empty if there is none yet)."""
+    """Rows of ``metrics.csv`` as floats (empty if there is none yet);
+    :class:`RunDirectoryError` names the file when a row is not a row of numbers in
+    :data:`METRIC_FIELDS`."""
     path = Path(run_dir) / METRICS_FILE
     if not path.exists():
         return []
-    with path.open() as fh:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+    try:
+        with path.open(encoding="utf-8", newline="") as fh:
+            reader = csv.DictReader(fh)
+            rows = [{k: float(row[k]) for k in METRIC_FIELDS} for row in reader]
+    except (OSError, UnicodeDecodeError, csv.Error, KeyError, TypeError, ValueError) as exc:
+        raise RunDirectoryError(f"{path}: not a metrics file of {METRIC_FIELDS}: {exc!r}") from exc
+    return rows
 
 
 def _write_metrics(run_dir: Path, rows: list[dict[str, float]]) -> None:
@@ -294,12 +396,18 @@ def _vec_env(config: TrainConfig) -> Any:
 class EvaluationCallback(BaseCallback):
     """Periodic deterministic evaluation, metrics, best model, checkpoints, early stop."""
 
-    def __init__(self, config: TrainConfig, run_dir: Path, state: dict[str, Any]) -> None:
+    def __init__(
+        self,
+        config: TrainConfig,
+        run_dir: Path,
+        state: dict[str, Any],
+        eval_env: AssemblyEnv | None = None,
+    ) -> None:
         super().__init__()
         self.config = config
         self.run_dir = run_dir
         self.state = state
-        self.eval_env = make_env_fn(config)()
+        self.eval_env = eval_env if eval_env is not None else make_env_fn(config)()
         self.eval_env.reset(seed=config.seed)
         self.rows = [r for r in read_metrics(run_dir) if r["timesteps"] <= state["timesteps"]]
         self.started = time.perf_counter()
@@ -346,7 +454,7 @@ class EvaluationCallback(BaseCallback):
         path = folder / f"step_{self.num_timesteps}.zip"
         save_model(self.model, path)
         state = {**self.state, "timesteps": self.num_timesteps, "wall_time": self.elapsed()}
-        atomic_write_text(folder / "state.json", json.dumps({**state, "model": path.name}))
+        atomic_write_text(folder / STATE_FILE, json.dumps({**state, "model": path.name}))
         for old in folder.glob("step_*.zip"):
             if old != path:
                 old.unlink()
@@ -381,6 +489,22 @@ def _row(results: list[EpisodeResult], steps: int, seconds: float, env: Assembly
 # --------------------------------------------------------------------------- entry points
 
 
+def run_finished(run_dir: Path, steps: int) -> bool:
+    """The run in ``run_dir`` wrote its final model and its summary counts at least
+    ``steps`` steps (or it stopped early because it solved the furniture)."""
+    summary = Path(run_dir) / SUMMARY_FILE
+    if not (Path(run_dir) / FINAL_MODEL).is_file() or not summary.is_file():
+        return False
+    try:
+        data = json.loads(summary.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    if not isinstance(data, dict):
+        return False
+    done = data.get("timesteps", 0)
+    return (isinstance(done, int) and done >= steps) or data.get("first_solved_step") is not None
+
+
 def train(
     config: TrainConfig,
     out: str | os.PathLike[str] = "runs",
@@ -388,29 +512,68 @@ def train(
     progress_bar: bool = True,
 ) -> Path:
     """Train a policy; returns the run directory (``out/<config.run_name()>`` unless
-    ``run_dir`` is given). An existing run directory with a checkpoint is resumed."""
+    ``run_dir`` is given).
+
+    Nothing is written before every environment argument has been checked (the
+    evaluation environment is built first), so a bad config leaves no run directory.
+    A run directory holding a run of the same config is continued: left as it is when
+    finished, resumed from its checkpoint if it has one, else started again. One holding
+    another config, or a folder that is not a run directory, is a
+    :class:`RunDirectoryError` (the run name leaves out most fields, so two configs can
+    share a name: give them different ``out`` folders)."""
     run_dir = Path(run_dir) if run_dir is not None else Path(out) / config.run_name()
-    state_file = run_dir / CHECKPOINTS / "state.json"
-    if state_file.exists():
-        return resume(run_dir, progress_bar=progress_bar)
+    if (run_dir / CONFIG_FILE).exists():
+        saved = TrainConfig.load(run_dir / CONFIG_FILE)
+        if saved != config:
+            differ = [
+                f.name
+                for f in dataclasses.fields(config)
+                if getattr(saved, f.name) != getattr(config, f.name)
+            ]
+            raise RunDirectoryError(
+                f"{run_dir}: holds a run of another config (differs in {differ}); "
+                "train into another folder, or resume that run as it is configured"
+            )
+        if run_finished(run_dir, config.steps):
+            return run_dir
+        if (run_dir / CHECKPOINTS / STATE_FILE).exists():
+            return resume(run_dir, progress_bar=progress_bar)
+    elif run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
+        raise RunDirectoryError(
+            f"{run_dir}: exists and is not a run directory (no {CONFIG_FILE}); "
+            "train into another folder"
+        )
+    eval_env = make_env_fn(config)()  # raises on any bad environment argument
     run_dir.mkdir(parents=True, exist_ok=True)
     config.save(run_dir / CONFIG_FILE)
     state = {"timesteps": 0, "wall_time": 0.0}
-    return _learn(config, run_dir, state, None, progress_bar)
+    return _learn(config, run_dir, state, None, progress_bar, eval_env)
 
 
 def resume(run_dir: str | os.PathLike[str], progress_bar: bool = True) -> Path:
-    """Continue a run from its latest checkpoint up to its configured steps."""
+    """Continue a run from its latest checkpoint up to its configured steps (a finished
+    run is left as it is)."""
     run_dir = Path(run_dir)
     config = TrainConfig.load(run_dir / CONFIG_FILE)
-    state_file = run_dir / CHECKPOINTS / "state.json"
+    if run_finished(run_dir, config.steps):
+        return run_dir
+    state_file = run_dir / CHECKPOINTS / STATE_FILE
     if not state_file.exists():
         raise RunDirectoryError(f"{run_dir}: no checkpoint to resume from ({state_file})")
-    try:
-        state = json.loads(state_file.read_text())
-    except json.JSONDecodeError as exc:
-        raise RunDirectoryError(f"{state_file}: corrupt checkpoint state: {exc}") from exc
-    return _learn(config, run_dir, state, run_dir / CHECKPOINTS / state["model"], progress_bar)
+    state = read_json(state_file, "the checkpoint state")
+    if not (
+        isinstance(state, dict)
+        and isinstance(state.get("model"), str)
+        and isinstance(state.get("timesteps"), int)
+        and state["timesteps"] >= 0
+        and isinstance(state.get("wall_time"), (int, float))
+    ):
+        raise RunDirectoryError(
+            f"{state_file}: not a checkpoint state (a JSON object with 'model', "
+            f"'timesteps' and 'wall_time'): {str(state)[:200]}"
+        )
+    checkpoint = run_dir / CHECKPOINTS / state["model"]
+    return _learn(config, run_dir, state, checkpoint, progress_bar)
 
 
 def _learn(
@@ -419,6 +582,7 @@ def _learn(
     state: dict[str, Any],
     checkpoint: Path | None,
     progress_bar: bool,
+    eval_env: AssemblyEnv | None = None,
 ) -> Path:
     threads = torch.get_num_threads()
     torch.set_num_threads(config.torch_threads)
@@ -429,7 +593,7 @@ def _learn(
         else:
             model = load_model(checkpoint, env=env, masked=config.masked)
             model.tensorboard_log = str(run_dir / "tb")
-        callback = EvaluationCallback(config, run_dir, state)
+        callback = EvaluationCallback(config, run_dir, state, eval_env)
         remaining = config.steps - state["timesteps"]
         if remaining > 0:
             model.learn(
@@ -440,7 +604,11 @@ def _learn(
                 progress_bar=progress_bar,
             )
         else:
+            # killed between the last checkpoint and the final model: finish without
+            # learning (a logger that writes nothing, which learn() would have set up)
+            model.set_logger(Logger(folder=None, output_formats=[]))
             callback.init_callback(model)
+            callback.num_timesteps = model.num_timesteps
         if not callback.rows or callback.rows[-1]["timesteps"] < model.num_timesteps:
             callback.evaluate()
         save_model(model, run_dir / FINAL_MODEL)
