@@ -13,7 +13,12 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import assemblerl.env  # noqa: F401  (registers the ids)
 from assemblerl.env import GENERIC_ID, PAPER_IDS, AssemblyEnv
-from assemblerl.errors import InvalidActionError, UnknownFurnitureError
+from assemblerl.errors import (
+    ArgumentError,
+    AssemblerlError,
+    InvalidActionError,
+    UnknownFurnitureError,
+)
 from assemblerl.oracle import correct_sequences, split_actions
 from conftest import PAPER, needs_shared
 
@@ -182,10 +187,20 @@ def test_every_reward_runs_in_the_env(reward):
 def test_bad_arguments():
     with pytest.raises(UnknownFurnitureError):
         AssemblyEnv(furniture="no_such_table")
-    with pytest.raises(ValueError, match="valid: "):
-        AssemblyEnv(reward="nope", **SMALL)
-    with pytest.raises(ValueError, match="registration"):
-        AssemblyEnv(registration="magic", **SMALL)
+    # unknown names are ValueErrors (issue 3) and the package's own ArgumentError
+    bad = [
+        ({"reward": "nope"}, "unknown reward 'nope'; valid: "),
+        ({"registration": "magic"}, "unknown registration 'magic'; valid: "),
+        ({"encoder": "magic"}, "unknown part encoder 'magic'; valid: "),
+        ({"scatter": "magic"}, "scatter must be"),
+        ({"obs_layout": "magic"}, "obs_layout must be"),
+        ({"icp_backend": "magic"}, "unknown ICP backend 'magic'; valid: "),
+        ({"reward_kwargs": {"colour": 1}}, "has no settings"),
+    ]
+    for kwargs, message in bad:
+        with pytest.raises(ArgumentError, match=message) as info:
+            AssemblyEnv(**{**SMALL, **kwargs})
+        assert isinstance(info.value, ValueError) and isinstance(info.value, AssemblerlError)
 
 
 @needs_shared

@@ -37,6 +37,11 @@ class UnknownFurnitureError(AssemblerlError, KeyError):
         return str(self.args[0])
 
 
+class ArgumentError(AssemblerlError, ValueError):
+    """An argument with an unknown name (the message lists the valid ones) or a value
+    outside what it accepts, e.g. an unknown reward, registration mode or encoder."""
+
+
 class InvalidActionError(AssemblerlError, ValueError):
     """An action index or tuple outside the action space (not to be confused with an
     action that is in the space but invalid in the current state, which is an outcome)."""

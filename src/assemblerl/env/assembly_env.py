@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from assemblerl.assembly.actions import decode, n_actions
 from assemblerl.assembly.state import AssemblyState, Outcome
+from assemblerl.errors import ArgumentError
 from assemblerl.features.encoders import DEFAULT_WEIGHTS, PartEncoder, make_encoder
 from assemblerl.features.parts import part_features
 from assemblerl.furniture.library import load_furniture
@@ -178,10 +179,10 @@ class AssemblyEnv(gym.Env):
     ) -> None:
         super().__init__()
         if obs_layout not in ("flat", "matrix"):
-            raise ValueError(f"obs_layout must be 'flat' or 'matrix', got {obs_layout!r}")
+            raise ArgumentError(f"obs_layout must be 'flat' or 'matrix', got {obs_layout!r}")
         self.obs_layout = obs_layout
         if scatter not in ("fixed", "episode"):
-            raise ValueError(f"scatter must be 'fixed' or 'episode', got {scatter!r}")
+            raise ArgumentError(f"scatter must be 'fixed' or 'episode', got {scatter!r}")
         if isinstance(furniture, Furniture):
             base = furniture
         else:

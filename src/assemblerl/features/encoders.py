@@ -22,6 +22,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import torch
 
+from assemblerl.errors import ArgumentError
 from assemblerl.features.descriptors import DESCRIPTOR_DIM, as_point_cloud, part_descriptor
 from assemblerl.features.pointnet2 import PointNet2, load_encoder_weights
 
@@ -232,7 +233,7 @@ def make_encoder(name: str, **kwargs: object) -> PartEncoder:
     try:
         factory = ENCODERS[name]
     except KeyError:
-        raise ValueError(
+        raise ArgumentError(
             f"unknown part encoder {name!r}; valid: {', '.join(sorted(ENCODERS))}"
         ) from None
     return factory(**kwargs)

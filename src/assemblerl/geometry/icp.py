@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from assemblerl.errors import ArgumentError
 from assemblerl.geometry.kdtree import Tree
 from assemblerl.geometry.measures import check_points, check_tree
 from assemblerl.geometry.nearest import CachedNearest
@@ -81,7 +82,7 @@ class ICPConfig:
         if not (counts_ok and min(lengths) > 0.0):
             raise ValueError(f"invalid ICP settings: {self}")
         if self.backend not in BACKENDS:
-            raise ValueError(f"unknown ICP backend {self.backend!r}; valid: {list(BACKENDS)}")
+            raise ArgumentError(f"unknown ICP backend {self.backend!r}; valid: {list(BACKENDS)}")
 
 
 @dataclass(frozen=True)

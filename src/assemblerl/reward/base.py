@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 from assemblerl.assembly.state import Outcome
+from assemblerl.errors import ArgumentError
 from assemblerl.presets import Preset
 from assemblerl.reward.scoring import Score
 
@@ -139,11 +140,11 @@ def make_reward(name: str, preset: Preset | None = None, **overrides: object) ->
     """
     cls = REWARDS.get(name)
     if cls is None:
-        raise ValueError(f"unknown reward {name!r}; valid: {reward_names()}")
+        raise ArgumentError(f"unknown reward {name!r}; valid: {reward_names()}")
     fields = {f.name for f in dataclasses.fields(cls.Config)}
     unknown = sorted(set(overrides) - fields)
     if unknown:
-        raise ValueError(f"reward {name!r} has no settings {unknown}; it has {sorted(fields)}")
+        raise ArgumentError(f"reward {name!r} has no settings {unknown}; it has {sorted(fields)}")
     values: dict[str, object] = {}
     if preset is not None and "n_th" in fields:
         values["n_th"] = preset.n_th

@@ -61,6 +61,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from assemblerl.assembly.state import AssemblyState
+from assemblerl.errors import ArgumentError
 from assemblerl.furniture.model import Furniture
 from assemblerl.furniture.shape import mesh_symmetries
 from assemblerl.geometry.measures import Measures, build_tree, compute_measures
@@ -129,7 +130,7 @@ class ScorerConfig:
 
     def __post_init__(self) -> None:
         if self.registration not in REGISTRATION_MODES:
-            raise ValueError(
+            raise ArgumentError(
                 f"unknown registration {self.registration!r}; valid: {list(REGISTRATION_MODES)}"
             )
         if self.n_points < 10 or self.d_th <= 0.0 or self.cache_size < 0 or self.n_anchor < 1:
