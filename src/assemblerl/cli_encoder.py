@@ -6,18 +6,23 @@ on its own (``typer.testing.CliRunner().invoke(encoder_app, ["pretrain", ...])``
 
 from __future__ import annotations
 
-import json
 import shlex
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from assemblerl.errors import AssemblerlError
 from assemblerl.features.encoders import default_weights_path
 from assemblerl.features.pointnet2 import load_encoder_weights
-from assemblerl.features.pretrain import PretrainConfig, pretrain, record_path
+from assemblerl.features.pretrain import (
+    PretrainConfig,
+    check_output_path,
+    pretrain,
+    read_record,
+)
 from assemblerl.features.shapes import Augmentation
 
 __all__ = ["encoder_app"]
@@ -36,8 +41,14 @@ def _encoder() -> None:
 
 
 def _fail(exc: Exception) -> None:
-    console.print(f"[red]error:[/red] {exc}")
+    """One-line ``error: ...`` message (not wrapped, no markup from the message), exit 2."""
+    console.print(f"[red]error:[/red] {escape(str(exc))}", soft_wrap=True)
     raise typer.Exit(2)
+
+
+def _say(text: str) -> None:
+    """Print plain text: paths and record values may hold ``[...]`` (no rich markup)."""
+    console.print(text, markup=False, highlight=False, soft_wrap=True)
 
 
 def command_line(out: Path, config: PretrainConfig, progress: bool = True) -> str:
@@ -111,11 +122,18 @@ def pretrain_command(
         )  # fmt: skip
     except ValueError as exc:
         _fail(exc)
-    result = pretrain(config, out, command=command_line(out, config, progress), progress=progress)
+    try:
+        check_output_path(out)  # before the training (pretrain checks again, too)
+        cmd = command_line(out, config, progress)
+        result = pretrain(config, out, command=cmd, progress=progress)
+    except AssemblerlError as exc:
+        _fail(exc)
+    except OSError as exc:  # e.g. a full disk while writing the outputs
+        _fail(Exception(f"{out}: cannot write the weights or their record ({exc})"))
     extra = ""
     if result.eval_points_accuracy is not None:
         extra = f", val@{config.eval_points} {result.eval_points_accuracy:.3f}"
-    console.print(
+    _say(
         f"wrote {result.weights} ({result.weights.stat().st_size / 1e6:.1f} MB) and "
         f"{result.record}: train {result.train_accuracy:.3f}, "
         f"val@{config.n_points} {result.val_accuracy:.3f}{extra}, "
@@ -138,17 +156,19 @@ def info_command(weights: WeightsOpt = None) -> None:
     except AssemblerlError as exc:
         _fail(exc)
     n_params = sum(p.numel() for p in model.parameters())
-    console.print(
+    _say(
         f"{path}: PointNet2 layout {model.layout!r}, {model.num_classes} classes, "
         f"{n_params} parameters"
     )
-    rec = record_path(path)
-    if rec.is_file():
-        data = json.loads(rec.read_text(encoding="utf-8"))
-        console.print(f"classes: {', '.join(data.get('classes', []))}")
+    try:  # the weights are fine (shown above); a bad record next to them is still an error
+        data = read_record(path)
+    except AssemblerlError as exc:
+        _fail(exc)
+    if data is not None:
+        _say(f"classes: {', '.join(data.get('classes', []))}")
         keys = ("command", "train_accuracy", "val_accuracy", "val_accuracy_at_eval_points")
         for key in keys:
-            console.print(f"{key}: {data.get(key)}")
+            _say(f"{key}: {data.get(key)}")
 
 
 if __name__ == "__main__":  # python -m assemblerl.cli_encoder ...

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import re
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -246,6 +247,58 @@ class PointNet2(nn.Module):
 # ----------------------------------------------------------------------------- weights I/O
 
 
+def _first_sentence(text: str, limit: int = 120) -> str:
+    """The first sentence of the first non-blank line of ``text``, at most ``limit`` chars."""
+    lines = [" ".join(line.split()) for line in re.sub(r"\x1b\[[0-9;]*m", "", text).splitlines()]
+    text = next((line for line in lines if line), "")  # (no ANSI codes, one line)
+    head = re.split(r"(?<=[^.])\. ", text, maxsplit=1)[0].rstrip(".")
+    return head if len(head) <= limit else head[: limit - 3].rstrip() + "..."
+
+
+def _load_failure(path: Path, exc: Exception) -> str:
+    """One line saying why ``torch.load`` refused ``path``.
+
+    torch's own messages run to a dozen lines (the ``weights_only`` note); the full
+    exception stays chained (``from exc``) for debugging.
+    """
+    if isinstance(exc, OSError) and exc.strerror:
+        return f"weights file cannot be read ({exc.strerror})"
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(256)
+    except OSError:
+        head = None
+    text = str(exc)
+    detail = text.split("WeightsUnpickler error:", 1)[-1] if "WeightsUnpickler" in text else text
+    detail = _first_sentence(detail)
+    reason = type(exc).__name__ + (f": {detail}" if detail else "")
+    if head is None:
+        return f"cannot be read as a torch state dict ({reason})"
+    if not head:
+        return "weights file is empty (0 bytes)"
+    found = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+    if found:
+        return (
+            f"holds a pickled {found.group(1)}, not a plain state dict of tensors "
+            "(weights are loaded with weights_only=True; save model.state_dict() instead)"
+        )
+    if head.startswith(b"PK\x03\x04"):
+        return f"corrupt or truncated torch weights archive ({reason})"
+    try:
+        sample = head.decode("utf-8")
+    except UnicodeDecodeError:  # may cut a character at the end: retry without it
+        try:
+            sample = head[:-3].decode("utf-8")
+        except UnicodeDecodeError:
+            sample = None
+    if sample is not None and all(c.isprintable() or c in "\t\r\n" for c in sample):
+        kind = "JSON" if sample.lstrip()[:1] in ("{", "[") else "text"
+        return f"is a {kind} file, not a torch weights file (.pt)"
+    if head[:1] == b"\x80":  # a pickle protocol marker: torch's legacy (non-zip) format
+        return f"corrupt or truncated torch weights file ({reason})"
+    return f"not a torch weights file ({reason})"
+
+
 def _read_state_dict(path: Path) -> dict[str, Tensor]:
     if not path.exists():
         raise EncoderWeightsError(path, "weights file does not exist")
@@ -254,9 +307,7 @@ def _read_state_dict(path: Path) -> dict[str, Tensor]:
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types (UnpicklingError, RuntimeError, EOF...)
-        raise EncoderWeightsError(
-            path, f"cannot be read as a torch state dict ({type(exc).__name__}: {exc})"
-        ) from exc
+        raise EncoderWeightsError(path, _load_failure(path, exc)) from exc
     if isinstance(obj, Mapping):
         for key in ("state_dict", "model"):
             if key in obj and isinstance(obj[key], Mapping):

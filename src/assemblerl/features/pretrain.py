@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
+from assemblerl.errors import AssemblerlError
 from assemblerl.features.encoders import NORMALIZATIONS, normalize_cloud
 from assemblerl.features.pointnet2 import PointNet2, save_encoder_weights
 from assemblerl.features.shapes import (
@@ -41,13 +42,29 @@ from assemblerl.features.shapes import (
 __all__ = [
     "EpochStats",
     "PretrainConfig",
+    "PretrainFileError",
     "PretrainResult",
+    "check_output_path",
     "evaluate",
     "predict",
     "pretrain",
+    "read_record",
     "recalibrate_batchnorm",
     "record_path",
 ]
+
+
+class PretrainFileError(AssemblerlError, ValueError):
+    """A pretraining output path cannot be written, or a JSON record cannot be read.
+
+    :param path: the file or folder at fault.
+    :param message: what is wrong.
+    """
+
+    def __init__(self, path: object, message: str) -> None:
+        self.path = str(path)
+        self.message = message
+        super().__init__(f"{self.path}: {message}")
 
 
 # ----------------------------------------------------------------------------- training
@@ -317,23 +334,89 @@ def _fit(config: PretrainConfig, progress: bool) -> tuple[PointNet2, list[EpochS
     return model.eval(), history
 
 
-def _write_json(path: Path, obj: dict[str, Any]) -> None:
-    """Write ``obj`` as JSON atomically (temp file + ``os.replace``)."""
+def _temp_next_to(path: Path) -> Path:
+    """A new empty temp file in ``path``'s folder (so that ``os.replace`` is atomic)."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(obj, fh, indent=2)
-            fh.write("\n")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    os.close(fd)
+    return Path(tmp)
 
 
 def record_path(weights: str | os.PathLike[str]) -> Path:
     """The JSON record written next to a weights file (same name, ``.json``)."""
     return Path(weights).with_suffix(".json")
+
+
+def check_output_path(out: str | os.PathLike[str]) -> Path:
+    """Check that :func:`pretrain` can write its weights to ``out`` and the record next
+    to it, before any training; returns ``out`` as a Path.
+
+    Refused: a name whose record would be the weights file itself (suffix ``.json``), a
+    folder or other non-regular file at ``out`` or at its record path, and a parent
+    that is a file or cannot be created or written. Missing parent folders are fine
+    (they are created when the weights are written).
+
+    :raises PretrainFileError: naming the path and saying why.
+    """
+    out = Path(out)
+    if out.name in ("", ".", ".."):
+        raise PretrainFileError(out, "weights path names a folder, not a file (e.g. encoder.pt)")
+    rec = record_path(out)
+    if out.suffix.lower() == ".json":
+        clash = "" if rec == out else " (on a case-insensitive file system)"
+        raise PretrainFileError(
+            out,
+            f"weights path has the suffix {out.suffix}, but the JSON record is written next to "
+            f"the weights as {rec.name}, so it would overwrite the weights{clash}; "
+            "use another suffix (e.g. .pt)",
+        )
+    for path, what in ((out, "weights path"), (rec, "record path")):
+        if path.is_dir():
+            raise PretrainFileError(path, f"{what} is an existing folder, not a file")
+        if path.exists() and not path.is_file():
+            raise PretrainFileError(path, f"{what} exists and is not a regular file")
+    folder = out.parent
+    while not folder.exists():
+        if folder.is_symlink():  # dangling link: mkdir would fail
+            raise PretrainFileError(folder, "folder is a broken symbolic link")
+        folder = folder.parent
+    if not folder.is_dir():
+        raise PretrainFileError(
+            folder, f"is a file, not a folder, so the weights {out} cannot be written in it"
+        )
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise PretrainFileError(folder, f"folder is not writable (for the weights {out})")
+    return out
+
+
+def read_record(weights: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The JSON record next to a weights file (:func:`record_path`); None if there is none.
+
+    :raises PretrainFileError: the record is not a regular file, cannot be read, is not
+        UTF-8, not JSON, not a JSON object, or its ``classes`` is not a list of names.
+    """
+    rec = record_path(weights)
+    if not rec.exists():
+        return None
+    if not rec.is_file():
+        raise PretrainFileError(rec, "record path exists and is not a regular file")
+    try:
+        data = json.loads(rec.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise PretrainFileError(rec, f"record cannot be read ({exc.strerror or exc})") from exc
+    except UnicodeDecodeError as exc:
+        raise PretrainFileError(
+            rec, f"record is not UTF-8 text (byte {exc.start}: {exc.reason})"
+        ) from exc
+    except json.JSONDecodeError as exc:
+        raise PretrainFileError(
+            rec, f"record is not valid JSON ({exc.msg}, line {exc.lineno} column {exc.colno})"
+        ) from exc
+    if not isinstance(data, dict):
+        raise PretrainFileError(rec, f"record must be a JSON object, got {type(data).__name__}")
+    classes = data.get("classes", [])
+    if not isinstance(classes, list) or not all(isinstance(c, str) for c in classes):
+        raise PretrainFileError(rec, "record entry 'classes' must be a list of names")
+    return data
 
 
 def _finish(config: PretrainConfig, model: PointNet2) -> tuple[float, float | None]:
@@ -354,7 +437,9 @@ def _finish(config: PretrainConfig, model: PointNet2) -> tuple[float, float | No
     return val_acc, eval_acc
 
 
-def _record(config: PretrainConfig, result: PretrainResult, command: str | None) -> dict[str, Any]:
+def _record(
+    config: PretrainConfig, result: PretrainResult, command: str | None, n_bytes: int
+) -> dict[str, Any]:
     last = result.history[-1]
     return {
         "command": command,
@@ -369,7 +454,7 @@ def _record(config: PretrainConfig, result: PretrainResult, command: str | None)
         "val_accuracy_at_eval_points": result.eval_points_accuracy,
         "seconds": round(result.seconds, 1),
         "cpu_seconds": round(result.cpu_seconds, 1),
-        "bytes": result.weights.stat().st_size,
+        "bytes": n_bytes,
         "torch": torch.__version__,
     }
 
@@ -390,10 +475,16 @@ def pretrain(
     per-epoch history and the final accuracies. Deterministic for a given config on a
     given torch build.
 
+    ``out`` is checked first (:func:`check_output_path`), so that a path that cannot be
+    written fails before the training. Both files are written to temp files in their
+    folder first, then moved into place (``os.replace``); on failure the temp files are
+    removed.
+
     :param command: the command line that produced the run, for the record.
     :param progress: show a tqdm bar per epoch (loss, train and val accuracy).
+    :raises PretrainFileError: ``out`` cannot be written (see :func:`check_output_path`).
     """
-    out = Path(out)
+    out = check_output_path(out)
     t0, cpu0 = time.perf_counter(), time.process_time()
     threads = torch.get_num_threads()
     if config.num_threads is not None:
@@ -404,11 +495,33 @@ def pretrain(
     finally:
         torch.set_num_threads(threads)
     seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - cpu0
-    save_encoder_weights(model, out)
-    os.chmod(out, 0o644)  # mkstemp creates 0600; weights are meant to be shared / shipped
     rec = record_path(out)
     result = PretrainResult(
         out, rec, model, tuple(history), val_acc, eval_acc, seconds, cpu_seconds
     )
-    _write_json(rec, _record(config, result, command))
+    _write_outputs(config, result, command)
     return result
+
+
+def _write_outputs(config: PretrainConfig, result: PretrainResult, command: str | None) -> None:
+    """Write the weights and the record to temp files next to them, then move both into
+    place (``os.replace``). On any failure the temp files are removed; a failure before
+    the moves (e.g. a full disk) leaves the existing files as they were."""
+    check_output_path(result.weights)  # again: the paths may have changed while training
+    result.weights.parent.mkdir(parents=True, exist_ok=True)
+    temps: list[Path] = []
+    try:
+        temps.append(_temp_next_to(result.weights))
+        save_encoder_weights(result.model, temps[0])  # itself atomic, onto the temp file
+        temps.append(_temp_next_to(result.record))
+        with temps[1].open("w", encoding="utf-8") as fh:
+            json.dump(_record(config, result, command, temps[0].stat().st_size), fh, indent=2)
+            fh.write("\n")
+        for tmp in temps:
+            os.chmod(tmp, 0o644)  # mkstemp creates 0600; weights are meant to be shared
+        os.replace(temps[0], result.weights)
+        os.replace(temps[1], result.record)
+    except BaseException:
+        for tmp in temps:
+            tmp.unlink(missing_ok=True)
+        raise
