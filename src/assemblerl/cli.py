@@ -7,6 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from assemblerl.cli_assemble import assemble_command
@@ -17,7 +18,7 @@ from assemblerl.cli_run import (
     report_command,
     train_command,
 )
-from assemblerl.errors import AssemblerlError
+from assemblerl.errors import AssemblerlError, UnknownFurnitureError
 from assemblerl.furniture.library import DEFAULT_FURNITURE, list_furniture, load_furniture
 from assemblerl.furniture.mjcf import DEFAULT_SITES_PER_PART
 
@@ -44,16 +45,32 @@ SitesOpt = Annotated[
 ]
 
 
-def _fail(exc: Exception) -> None:
-    console.print(f"[red]error:[/red] {exc}")
+def _fail(exc: Exception | str) -> None:
+    # one line, whatever its length; the message is text, not rich markup
+    console.print(f"[red]error:[/red] {escape(str(exc))}", soft_wrap=True)
     raise typer.Exit(2)
 
 
 def _load(name: str, library: Path | None, sites_per_part: int):
+    """The furniture ``name`` (a short paper name such as ``lack`` too, as the env and
+    ``train`` accept), or exit 2 with a one-line error."""
+    from assemblerl.presets import resolve_name
+
+    resolved = resolve_name(name)
     try:
-        return load_furniture(name, library, sites_per_part)
+        return load_furniture(resolved, library, sites_per_part)
+    except UnknownFurnitureError as exc:
+        if resolved != name:
+            _fail(f"{exc} ({name!r} is short for {resolved!r})")
+        _fail(exc)
     except (AssemblerlError, FileNotFoundError) as exc:
         _fail(exc)
+
+
+def _seed_value(seed: str) -> int | str:
+    """A ``--seed`` value: an index if it is a number, else a part name."""
+    text = seed.strip()
+    return int(text) if text.lstrip("-").isdigit() else seed
 
 
 @library_app.command("list")
@@ -64,9 +81,12 @@ def library_list(library: LibraryOpt = None) -> None:
     except (AssemblerlError, FileNotFoundError) as exc:
         _fail(exc)
     where = str(library) if library else "procedural library (embedded default)"
-    console.print(f"{len(names)} furniture in {where}:")
+    if not names:
+        console.print(f"0 furniture in {escape(where)} (no *.xml files in the folder)")
+        return
+    console.print(f"{len(names)} furniture in {escape(where)}:")
     for name in names:
-        console.print(f"  {name}")
+        console.print(f"  {escape(name)}")
 
 
 @library_app.command("show")
@@ -95,7 +115,10 @@ def library_show(
     if seed is None and preset is not None:
         seed = preset.seed_part
     if seed is not None:
-        furniture = furniture.with_seed(int(seed) if seed.isdigit() else seed)
+        try:
+            furniture = furniture.with_seed(_seed_value(seed))
+        except AssemblerlError as exc:
+            _fail(exc)
     truth = GroundTruth(furniture)
     table = Table(title=f"{furniture.name} ({furniture.n_parts} parts)")
     for col in ("#", "part", "real sites", "fake sites", "area m2", "size m", "shape class"):
@@ -137,19 +160,33 @@ def render(
     name: Annotated[
         str, typer.Argument(help="Furniture name (or path to an XML file).")
     ] = DEFAULT_FURNITURE,
-    out: Annotated[Path, typer.Option("--out", "-o", help="PNG file to write.")] = Path(
-        "furniture.png"
-    ),
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            "-o",
+            help="Picture to write; its suffix picks the format (.png, .jpg, .pdf, .svg ...).",
+        ),
+    ] = Path("furniture.png"),
     library: LibraryOpt = None,
     sites_per_part: SitesOpt = DEFAULT_SITES_PER_PART,
     sites: Annotated[bool, typer.Option(help="Mark connection sites.")] = True,
 ) -> None:
     """Picture of the assembled furniture, parts coloured and sites marked."""
-    from assemblerl.render import render_furniture
+    from assemblerl.render import picture_format, render_furniture
 
+    try:
+        picture_format(out)  # a bad output path fails before any work
+    except AssemblerlError as exc:
+        _fail(exc)
     furniture = _load(name, library, sites_per_part)
-    path = render_furniture(furniture, out, show_sites=sites)
-    console.print(f"wrote {path}")
+    try:
+        path = render_furniture(furniture, out, show_sites=sites)
+    except AssemblerlError as exc:
+        _fail(exc)
+    except OSError as exc:
+        _fail(f"cannot write {str(out)!r}: {exc}")
+    console.print(f"wrote {escape(str(path))}")
 
 
 @app.command("export")
@@ -162,10 +199,20 @@ def export(
     sites_per_part: SitesOpt = DEFAULT_SITES_PER_PART,
 ) -> None:
     """Export a furniture (e.g. a procedural one) to the IKEA XML + STL format."""
-    from assemblerl.furniture.export import export_mjcf
+    from assemblerl.furniture.export import check_output_folder, export_mjcf
 
+    try:
+        check_output_folder(out)  # a bad output path fails before any work
+    except AssemblerlError as exc:
+        _fail(exc)
     furniture = _load(name, library, sites_per_part)
-    console.print(f"wrote {export_mjcf(furniture, out)}")
+    try:
+        path = export_mjcf(furniture, out)
+    except AssemblerlError as exc:
+        _fail(exc)
+    except OSError as exc:
+        _fail(f"cannot export to {str(out)!r}: {exc}")
+    console.print(f"wrote {escape(str(path))}")
 
 
 app.command("train")(train_command)

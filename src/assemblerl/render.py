@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -9,8 +11,10 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.backend_bases import FigureCanvasBase
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
+from assemblerl.furniture.export import OutputPathError, check_output_file
 from assemblerl.furniture.model import Furniture
 
 PALETTE = plt.get_cmap("tab10").colors + plt.get_cmap("Set2").colors
@@ -103,10 +107,42 @@ def draw_assembly(
     ax.set_zlabel("z (m)")
 
 
-def render_furniture(furniture: Furniture, out: str | Path, show_sites: bool = True) -> Path:
-    """Save a picture of the assembled furniture: parts coloured, sites marked
-    (dots: real sites, crosses: distractors), the seed named in the legend."""
-    fig = plt.figure(figsize=(9, 7), dpi=110)
+def picture_format(out: str | Path) -> str:
+    """The matplotlib format of a picture file, from its suffix (``png`` without one).
+
+    :raises OutputPathError: for a suffix matplotlib cannot write, or an ``out`` that is
+        an existing folder or below a file (see
+        :func:`~assemblerl.furniture.export.check_output_file`).
+    """
+    out = check_output_file(out)
+    fmt = out.suffix[1:].lower() or "png"
+    supported = FigureCanvasBase.get_supported_filetypes()
+    if fmt not in supported:
+        raise OutputPathError(
+            out,
+            f"cannot write pictures of type {out.suffix!r}; use one of "
+            + ", ".join(f".{k}" for k in sorted(supported)),
+        )
+    return fmt
+
+
+def _save_figure(fig: plt.Figure, out: Path, fmt: str) -> None:
+    """Write ``fig`` to a temporary file next to ``out`` (same suffix), then rename it;
+    the temporary file is removed on any failure."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=out.suffix)
+    os.close(fd)
+    try:
+        fig.savefig(name, format=fmt)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(name, 0o666 & ~umask)
+        os.replace(name, out)
+    finally:
+        Path(name).unlink(missing_ok=True)
+
+
+def _draw_furniture(fig: plt.Figure, furniture: Furniture, show_sites: bool) -> None:
     ax = fig.add_subplot(111, projection="3d")
     draw_assembly(ax, furniture, show_sites=show_sites)
     ax.view_init(elev=22, azim=-60)
@@ -128,10 +164,24 @@ def render_furniture(furniture: Furniture, out: str | Path, show_sites: bool = T
         f"{furniture.name}: {furniture.n_parts} parts, {furniture.sites_per_part} sites each"
     )
     fig.tight_layout()
+
+
+def render_furniture(furniture: Furniture, out: str | Path, show_sites: bool = True) -> Path:
+    """Save a picture of the assembled furniture: parts coloured, sites marked
+    (dots: real sites, crosses: distractors), the seed named in the legend.
+
+    The format follows ``out``'s suffix (PNG without one); the file is written to a
+    temporary file in the same folder, then renamed.
+
+    :raises OutputPathError: for an unsupported suffix or an ``out`` that is a folder or
+        below a file, before anything is drawn.
+    """
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(out)
+    fmt = picture_format(out)
+    fig = plt.figure(figsize=(9, 7), dpi=110)
+    try:
+        _draw_furniture(fig, furniture, show_sites)
+        _save_figure(fig, out, fmt)
+    finally:
+        plt.close(fig)
     return out

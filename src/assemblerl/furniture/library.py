@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from assemblerl.errors import UnknownFurnitureError
+from assemblerl.errors import AssemblerlError, UnknownFurnitureError
 from assemblerl.furniture import procedural
 from assemblerl.furniture.mjcf import DEFAULT_SITES_PER_PART, load_mjcf
 from assemblerl.furniture.model import Furniture
@@ -17,14 +17,37 @@ from assemblerl.furniture.model import Furniture
 DEFAULT_FURNITURE = procedural.DEFAULT_FURNITURE
 
 
+class LibraryFolderError(AssemblerlError, FileNotFoundError):
+    """A library folder that does not exist or is not a folder (a ``FileNotFoundError``
+    too, as this used to be).
+
+    :param path: the path given as the library.
+    :param message: what is wrong with it.
+    """
+
+    def __init__(self, path: object, message: str) -> None:
+        self.path = str(path)
+        self.message = message
+        super().__init__(f"library folder {self.path!r} {message}")
+
+    def __str__(self) -> str:  # OSError would format errno/filename
+        return str(self.args[0])
+
+
 def list_furniture(library: str | Path | None = None) -> list[str]:
-    """Names of the furniture in ``library`` (sorted; the procedural ones by default)."""
+    """Names of the furniture in ``library`` (sorted; the procedural ones by default):
+    the stems of the regular files ``*.xml`` directly in the folder.
+
+    :raises LibraryFolderError: if ``library`` does not exist or is not a folder.
+    """
     if library is None:
         return procedural.default_library_names()
     folder = Path(library)
+    if not folder.exists():
+        raise LibraryFolderError(folder, "does not exist")
     if not folder.is_dir():
-        raise FileNotFoundError(f"library folder {str(folder)!r} does not exist")
-    return sorted(p.stem for p in folder.glob("*.xml"))
+        raise LibraryFolderError(folder, "is a file, not a folder")
+    return sorted(p.stem for p in folder.glob("*.xml") if p.is_file())
 
 
 def furniture_path(name: str, library: str | Path | None) -> Path | None:

@@ -26,7 +26,14 @@ import numpy as np
 import trimesh
 
 from assemblerl.errors import FurnitureFormatError
-from assemblerl.furniture.model import Furniture, Part, Site, largest_part, parse_site_name
+from assemblerl.furniture.model import (
+    Furniture,
+    FurnitureValueError,
+    Part,
+    Site,
+    largest_part,
+    parse_site_name,
+)
 from assemblerl.geometry.transforms import euler_xyz_to_matrix, make_pose, quat_wxyz_to_matrix
 
 DEFAULT_SITES_PER_PART = 6
@@ -57,6 +64,7 @@ def _floats(
 
 def _local_pose(path: Path, element: ET.Element, degrees: bool) -> np.ndarray:
     """Pose of an MJCF element (body, geom, site) in its parent frame."""
+    where = f"<{element.tag} name={element.get('name')!r}>"
     pos = _floats(path, element, "pos", (3,))
     rot = None
     quat = _floats(path, element, "quat", (4,))
@@ -69,13 +77,29 @@ def _local_pose(path: Path, element: ET.Element, degrees: bool) -> np.ndarray:
             rot = euler_xyz_to_matrix(euler, degrees=degrees)
         elif axisangle is not None:
             axis, angle = axisangle[:3], axisangle[3] * (np.pi / 180 if degrees else 1.0)
+            biggest = float(np.max(np.abs(axis)))
+            if biggest == 0.0:
+                raise FurnitureFormatError(
+                    path,
+                    f"{where} axisangle={element.get('axisangle')!r}: the rotation axis "
+                    "(first 3 numbers) has zero length",
+                )
+            axis = axis / biggest  # no overflow in the norm of a huge axis
             axis = axis / np.linalg.norm(axis)
             rot = trimesh.transformations.rotation_matrix(angle, axis)[:3, :3]
     except (ValueError, ZeroDivisionError, FloatingPointError) as exc:
-        raise FurnitureFormatError(
-            path, f"<{element.tag} name={element.get('name')!r}>: {exc}"
-        ) from None
-    return make_pose(pos, rot)
+        if isinstance(exc, FurnitureFormatError):
+            raise
+        raise FurnitureFormatError(path, f"{where}: {exc}") from None
+    pose = make_pose(pos, rot)
+    if not np.all(np.isfinite(pose)):
+        attrs = " ".join(
+            f"{a}={element.get(a)!r}"
+            for a in ("pos", "quat", "euler", "axisangle")
+            if element.get(a)
+        )
+        raise FurnitureFormatError(path, f"{where} {attrs} gives a non-finite pose")
+    return pose
 
 
 def _parse(path: Path) -> ET.Element:
@@ -128,8 +152,18 @@ class _MeshAssets:
                 raise FurnitureFormatError(file, f"cannot read mesh {name!r}: {exc}") from None
             if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
                 raise FurnitureFormatError(file, f"mesh {name!r} ({where}) is empty")
+            if not loaded.area > 0.0:
+                raise FurnitureFormatError(
+                    file, f"mesh {name!r} ({where}) has zero surface area (degenerate triangles)"
+                )
             mesh = loaded.copy()
             mesh.vertices = np.asarray(mesh.vertices) * scale
+            if not mesh.area > 0.0:
+                raise FurnitureFormatError(
+                    self.path,
+                    f"<mesh name={name!r}> scale='{' '.join(f'{v:g}' for v in scale)}' gives "
+                    f"mesh {file.name!r} ({where}) zero surface area",
+                )
             self.cache[name] = mesh
         return self.cache[name].copy()
 
@@ -174,7 +208,10 @@ def _body_mesh(path: Path, body: ET.Element, assets: _MeshAssets, degrees: bool)
         raise FurnitureFormatError(
             path, f"<body name={name!r}> has no geometry (no mesh or visible geom)"
         )
-    return pieces[0] if len(pieces) == 1 else trimesh.util.concatenate(pieces)
+    mesh = pieces[0] if len(pieces) == 1 else trimesh.util.concatenate(pieces)
+    if not mesh.area > 0.0:  # e.g. primitives of size 0
+        raise FurnitureFormatError(path, f"<body name={name!r}> geometry has zero surface area")
+    return mesh
 
 
 def _walk_bodies(parent: ET.Element, parent_pose: np.ndarray, path: Path, degrees: bool):
@@ -240,9 +277,13 @@ def load_mjcf(
     :param sites_per_part: every part gets exactly this many sites (real first, then the
         file's fake sites, then generated distractors).
     :param seed: seed part by name or index; default the part with the largest surface area.
-    :raises FurnitureFormatError: naming the file and element at fault.
+    :raises FurnitureFormatError: naming the file and element at fault (or a ``seed``
+        that is no part of the file).
+    :raises FurnitureValueError: for ``sites_per_part`` below 1.
     """
     path = Path(path)
+    if sites_per_part < 1:
+        raise FurnitureValueError(f"{path}: sites_per_part={sites_per_part}, needs at least 1")
     root = _parse(path)
     compiler = root.find("compiler")
     degrees = (compiler.get("angle", "degree") if compiler is not None else "degree") != "radian"
@@ -253,6 +294,10 @@ def load_mjcf(
         body_name = body.get("name")
         if not body_name:
             raise FurnitureFormatError(path, "a <body> has no name attribute")
+        if any(p.name == body_name for p in parts):
+            raise FurnitureFormatError(
+                path, f"two <body> elements are named {body_name!r} (part names must be unique)"
+            )
         mesh = _body_mesh(path, body, assets, degrees)
         real, fake = _body_sites(path, body, degrees)
         if len(real) > sites_per_part:
@@ -264,14 +309,20 @@ def load_mjcf(
             )
         sites = (real + fake)[:sites_per_part]
         sites += distractor_sites(name, body_name, mesh, real, sites_per_part - len(sites))
-        parts.append(Part(body_name, mesh, pose, tuple(sites)))
+        try:
+            parts.append(Part(body_name, mesh, pose, tuple(sites)))
+        except FurnitureValueError as exc:
+            raise FurnitureFormatError(path, f"<body name={body_name!r}>: {exc}") from None
     if len(parts) < 2:
         raise FurnitureFormatError(path, f"needs at least 2 bodies, found {len(parts)}")
     seed_index = largest_part(parts)
-    furniture = Furniture(name, tuple(parts), seed_index, str(path))
+    try:
+        furniture = Furniture(name, tuple(parts), seed_index, str(path))
+    except FurnitureValueError as exc:
+        raise FurnitureFormatError(path, str(exc)) from None
     if seed is not None:
         try:
             furniture = furniture.with_seed(seed)
         except (KeyError, ValueError) as exc:
-            raise FurnitureFormatError(path, f"seed {seed!r}: {exc}") from None
+            raise FurnitureFormatError(path, str(exc)) from None
     return furniture

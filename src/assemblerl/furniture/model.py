@@ -7,21 +7,52 @@ furniture. ``Site.pose`` maps the site frame to the part frame.
 
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
 import trimesh
 
-from assemblerl.errors import UnknownFurnitureError
+from assemblerl.errors import AssemblerlError, UnknownFurnitureError
+
+
+class FurnitureValueError(AssemblerlError, ValueError):
+    """A furniture cannot be built or changed as asked: a value out of range (sites per
+    part, seed part, a pose) or inconsistent parts. The message names the furniture and
+    the value; it is a ``ValueError`` too, for callers that catch that."""
+
+
+class InvalidSeedError(FurnitureValueError, KeyError):
+    """A seed part (name or index) that is not a part of the furniture; the message lists
+    the valid indices and names. A ``KeyError`` too (an unknown part name used to be one).
+
+    :param furniture: the furniture's name.
+    :param seed: the seed asked for.
+    :param names: the furniture's part names, in order.
+    """
+
+    def __init__(self, furniture: str, seed: object, names: list[str]) -> None:
+        self.furniture = furniture
+        self.seed = seed
+        self.names = list(names)
+        shown = ", ".join(f"{i} {n}" for i, n in enumerate(self.names[:40]))
+        more = " ..." if len(self.names) > 40 else ""
+        super().__init__(
+            f"seed part {seed!r} is not a part of {furniture!r}; valid: an index "
+            f"0..{len(self.names) - 1} or a part name ({shown}{more})"
+        )
+
+    def __str__(self) -> str:  # KeyError would quote the whole message
+        return str(self.args[0])
 
 
 def _frozen(array: np.ndarray, shape: tuple[int, ...], what: str) -> np.ndarray:
     out = np.array(array, dtype=float, copy=True)
     if out.shape != shape:
-        raise ValueError(f"{what} must have shape {shape}, got {out.shape}")
+        raise FurnitureValueError(f"{what} must have shape {shape}, got {out.shape}")
     if not np.all(np.isfinite(out)):
-        raise ValueError(f"{what} has non-finite entries")
+        raise FurnitureValueError(f"{what} has non-finite entries")
     out.setflags(write=False)
     return out
 
@@ -144,20 +175,26 @@ class Furniture:
     def __post_init__(self) -> None:
         object.__setattr__(self, "parts", tuple(self.parts))
         if len(self.parts) < 2:
-            raise ValueError(
+            raise FurnitureValueError(
                 f"furniture {self.name!r} needs at least 2 parts, has {len(self.parts)}"
             )
         names = [p.name for p in self.parts]
         if len(set(names)) != len(names):
-            raise ValueError(f"furniture {self.name!r} has duplicate part names: {names}")
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise FurnitureValueError(
+                f"furniture {self.name!r} has duplicate part names: {', '.join(map(repr, dup))}"
+            )
         counts = {len(p.sites) for p in self.parts}
         if len(counts) != 1:
-            raise ValueError(
+            raise FurnitureValueError(
                 f"furniture {self.name!r}: every part needs the same number of sites, got "
                 + ", ".join(f"{p.name}={len(p.sites)}" for p in self.parts)
             )
         if not 0 <= self.seed < len(self.parts):
-            raise ValueError(f"seed index {self.seed} out of range for {len(self.parts)} parts")
+            raise FurnitureValueError(
+                f"furniture {self.name!r}: seed index {self.seed} out of range for "
+                f"{len(self.parts)} parts"
+            )
 
     @property
     def n_parts(self) -> int:
@@ -185,8 +222,22 @@ class Furniture:
         )
 
     def with_seed(self, seed: int | str) -> Furniture:
-        """A copy with another seed part, given by index or part name."""
-        index = self.part_index(seed) if isinstance(seed, str) else int(seed)
+        """A copy with another seed part, given by index or part name.
+
+        :raises InvalidSeedError: for a name that is no part's or an index out of range
+            (the message lists the valid ones).
+        """
+        if isinstance(seed, str):
+            if seed not in self.part_names:
+                raise InvalidSeedError(self.name, seed, self.part_names)
+            index = self.part_names.index(seed)
+        else:
+            try:
+                index = operator.index(seed)
+            except TypeError:
+                raise InvalidSeedError(self.name, seed, self.part_names) from None
+            if not 0 <= index < self.n_parts:
+                raise InvalidSeedError(self.name, seed, self.part_names)
         return Furniture(self.name, self.parts, index, self.source)
 
     def target_poses(self) -> np.ndarray:

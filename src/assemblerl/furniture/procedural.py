@@ -34,7 +34,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from assemblerl.errors import UnknownFurnitureError
-from assemblerl.furniture.model import Furniture, Part, Site, largest_part
+from assemblerl.furniture.model import Furniture, FurnitureValueError, Part, Site, largest_part
 from assemblerl.furniture.shape import ShapeTolerance, mesh_symmetries
 from assemblerl.geometry.transforms import invert_pose, make_pose, transform_points
 
@@ -166,9 +166,11 @@ class _Builder:
         for name, mesh in self.meshes.items():
             real = self.real[name]
             if len(real) > sites_per_part:
-                raise ValueError(
+                most = max(len(r) for r in self.real.values())
+                raise FurnitureValueError(
                     f"{self.name}: part {name!r} has {len(real)} real sites, more than "
-                    f"sites_per_part={sites_per_part}"
+                    f"sites_per_part={sites_per_part}; use sites_per_part >= {most} "
+                    f"(CLI: --sites-per-part {most})"
                 )
             fakes = _fake_sites(mesh, real, sites_per_part - len(real), len(real) + 1)
             parts.append(Part(name, mesh, self.poses[name], (*real, *fakes)))
@@ -346,11 +348,13 @@ FAMILIES: dict[str, Callable[..., Furniture]] = {
 def generate(family: str, seed: int = 0, sites_per_part: int = DEFAULT_SITES_PER_PART) -> Furniture:
     """The furniture of ``family`` for ``seed`` (cached; furniture are immutable).
 
-    :raises ValueError: for an unknown family (the message lists the valid ones) or a
-        ``sites_per_part`` below a part's number of real sites.
+    :raises FurnitureValueError: (a ``ValueError``) for an unknown family (the message
+        lists the valid ones) or a ``sites_per_part`` below a part's number of real sites.
     """
     if family not in FAMILIES:
-        raise ValueError(f"unknown furniture family {family!r}; valid: {', '.join(FAMILIES)}")
+        raise FurnitureValueError(
+            f"unknown furniture family {family!r}; valid: {', '.join(FAMILIES)}"
+        )
     return FAMILIES[family](int(seed), sites_per_part)
 
 

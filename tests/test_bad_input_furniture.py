@@ -1,0 +1,331 @@
+"""Bad input to the furniture loaders and to the ``library``, ``render`` and ``export``
+commands: a typed error naming the file, element or value; exit code 2 with a one-line
+``error:`` message; no temporary file left behind."""
+
+from __future__ import annotations
+
+import shutil
+import warnings
+from pathlib import Path
+
+import matplotlib.figure
+import pytest
+from typer.testing import CliRunner
+
+from assemblerl.cli import app
+from assemblerl.errors import AssemblerlError, FurnitureFormatError, UnknownFurnitureError
+from assemblerl.furniture.export import OutputPathError, export_mjcf
+from assemblerl.furniture.library import LibraryFolderError, list_furniture, load_furniture
+from assemblerl.furniture.mjcf import load_mjcf
+from assemblerl.furniture.model import Furniture, FurnitureValueError, InvalidSeedError
+from assemblerl.furniture.procedural import generate
+from conftest import PAPER, needs_shared
+
+runner = CliRunner()
+NAME = "proc_table_s0"  # top + leg1..leg4
+
+
+def _fails(args: list[str], *needles: str) -> str:
+    """Run the CLI, check it exits 2 with a one-line error naming every needle."""
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2, result.output
+    assert isinstance(result.exception, SystemExit), result.exception  # no traceback
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.output
+    for needle in needles:
+        assert needle in result.output, (needle, result.output)
+    return result.output
+
+
+def _files(folder: Path) -> list[str]:
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory) -> Path:
+    """proc_table_s0 exported to the IKEA format (XML + STLs), built once."""
+    folder = tmp_path_factory.mktemp("exported")
+    export_mjcf(generate("table", 0), folder)
+    return folder
+
+
+@pytest.fixture
+def library(exported, tmp_path) -> Path:
+    """A fresh copy of the exported table, to be edited by a test."""
+    folder = tmp_path / "lib"
+    shutil.copytree(exported, folder)
+    return folder
+
+
+def _edit(library: Path, old: str, new: str, count: int = 1) -> Path:
+    xml = library / f"{NAME}.xml"
+    text = xml.read_text()
+    assert old in text, old
+    xml.write_text(text.replace(old, new, count))
+    return xml
+
+
+def _body_tag(library: Path, body: str) -> str:
+    """The opening tag ``<body name="..." pos="..." quat="...">`` of ``body``."""
+    text = (library / f"{NAME}.xml").read_text()
+    start = text.index(f'<body name="{body}"')
+    return text[start : text.index(">", start) + 1]
+
+
+# --- 1. seed part ------------------------------------------------------------------------
+
+
+def test_with_seed_names_the_seed_and_the_valid_parts():
+    table = generate("table", 0)
+    with pytest.raises(InvalidSeedError, match=r"'bogus'.*0 top, 1 leg1") as info:
+        table.with_seed("bogus")
+    assert isinstance(info.value, AssemblerlError)
+    assert isinstance(info.value, KeyError) and isinstance(info.value, ValueError)
+    for bad in (99, 5, -1):
+        with pytest.raises(InvalidSeedError, match=rf"seed part {bad} .*0\.\.4"):
+            table.with_seed(bad)
+    assert table.with_seed(4).seed_part.name == "leg4"
+    assert table.with_seed("leg2").seed == 2
+
+
+@pytest.mark.parametrize(
+    ("seed", "needle"), [("bogus", "'bogus'"), ("99", "seed part 99"), ("-1", "seed part -1")]
+)
+def test_cli_bad_seed_exits_2(seed, needle):
+    _fails(["library", "show", "--seed", seed, "--no-count"], needle, "0 top", "4 leg4")
+
+
+# --- 2. sites per part -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n", [0, -3])
+def test_procedural_sites_per_part_is_a_typed_value_error(n):
+    with pytest.raises(FurnitureValueError, match=rf"sites_per_part={n}") as info:
+        generate("table", 0, sites_per_part=n)
+    assert isinstance(info.value, AssemblerlError) and isinstance(info.value, ValueError)
+    assert "--sites-per-part 4" in str(info.value)
+
+
+def test_xml_sites_per_part_below_one(library):
+    with pytest.raises(FurnitureValueError, match="sites_per_part=0"):
+        load_mjcf(library / f"{NAME}.xml", sites_per_part=0)
+
+
+@pytest.mark.parametrize("n", ["0", "-3"])
+@pytest.mark.parametrize("command", ["show", "render", "export"])
+def test_cli_bad_sites_per_part_exits_2(command, n, tmp_path):
+    args = {
+        "show": ["library", "show", "--no-count"],
+        "render": ["render", "-o", str(tmp_path / "t.png")],
+        "export": ["export", "-o", str(tmp_path / "out")],
+    }[command]
+    _fails([*args, "--sites-per-part", n], f"sites_per_part={n}", NAME)
+    assert _files(tmp_path) == []
+
+
+# --- 3. zero rotation axis ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("where", ["body", "site"])
+def test_zero_axisangle_axis_names_file_and_element(library, where):
+    if where == "body":
+        tag = _body_tag(library, "top")
+        start = tag.index(' quat="')
+        quat = tag[start : tag.index('"', start + 7) + 1]
+        xml = _edit(library, tag, tag.replace(quat, ' axisangle="0 0 0 90"'))
+        element = "<body name='top'>"
+    else:
+        text = (library / f"{NAME}.xml").read_text()
+        start = text.index("<site ")
+        tag = text[start : text.index("/>", start) + 2]
+        q = tag.index(' quat="')
+        quat = tag[q : tag.index('"', q + 7) + 1]
+        xml = _edit(library, tag, tag.replace(quat, ' axisangle="0 0 0 90"'))
+        element = "<site name="
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no division by zero on the way
+        with pytest.raises(FurnitureFormatError, match="axisangle='0 0 0 90'") as info:
+            load_mjcf(xml)
+    assert info.value.path == str(xml)
+    assert element in str(info.value) and "zero length" in str(info.value)
+    _fails(["library", "show", NAME, "--library", str(library), "--no-count"], "axisangle")
+
+
+# --- 4. duplicate body names -------------------------------------------------------------
+
+
+def test_duplicate_body_names_name_the_file_and_the_name(library):
+    xml = _edit(library, '<body name="leg2"', '<body name="leg1"')
+    with pytest.raises(FurnitureFormatError, match="'leg1'") as info:
+        load_mjcf(xml)
+    assert info.value.path == str(xml) and "two <body> elements" in str(info.value)
+    _fails(["library", "show", NAME, "--library", str(library), "--no-count"], str(xml), "leg1")
+
+
+def test_model_duplicate_part_names_are_a_typed_value_error():
+    table = generate("table", 0)
+    parts = (table.parts[0], table.parts[1], table.parts[1])
+    with pytest.raises(FurnitureValueError, match="duplicate part names: 'leg1'"):
+        Furniture("dup", parts)
+
+
+# --- 5. zero-area geometry ---------------------------------------------------------------
+
+
+def test_zero_mesh_scale_is_rejected_naming_file_mesh_and_body(library):
+    xml = _edit(
+        library,
+        f'name="top" file="{NAME}/top.stl" scale="1 1 1"',
+        f'name="top" file="{NAME}/top.stl" scale="0 0 0"',
+    )
+    with pytest.raises(FurnitureFormatError, match="zero surface area") as info:
+        load_mjcf(xml)
+    assert info.value.path == str(xml)
+    message = str(info.value)
+    assert "<mesh name='top'>" in message and "top.stl" in message and "body 'top'" in message
+    _fails(["library", "show", NAME, "--library", str(library), "--no-count"], "scale='0 0 0'")
+
+
+def test_degenerate_stl_is_rejected_naming_file_mesh_and_body(library):
+    stl = library / NAME / "leg1.stl"
+    stl.write_text(
+        "solid x\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\n"
+        "vertex 2 0 0\nendloop\nendfacet\nendsolid x\n"
+    )
+    with pytest.raises(FurnitureFormatError, match="zero surface area") as info:
+        load_mjcf(library / f"{NAME}.xml")
+    assert info.value.path == str(stl)
+    assert "mesh 'leg1'" in str(info.value) and "body 'leg1'" in str(info.value)
+
+
+def test_zero_size_primitive_is_rejected(library):
+    tag = _body_tag(library, "leg1")
+    text = (library / f"{NAME}.xml").read_text()
+    geom_start = text.index("<geom", text.index(tag))
+    geom = text[geom_start : text.index("/>", geom_start) + 2]
+    xml = _edit(library, geom, '<geom type="box" size="0 0 0"/>')
+    with pytest.raises(FurnitureFormatError, match="<body name='leg1'> geometry has zero"):
+        load_mjcf(xml)
+
+
+# --- 6. and 7. output paths --------------------------------------------------------------
+
+
+def test_render_to_an_existing_folder_fails_first_and_leaves_nothing(tmp_path):
+    folder = tmp_path / "adir"
+    folder.mkdir()
+    # the output is checked before the furniture is even looked up
+    _fails(["render", "no_such_furniture", "-o", str(folder)], str(folder), "is a folder")
+    assert _files(tmp_path) == ["adir"]
+
+
+def test_render_keeps_the_suffix_and_its_format(tmp_path):
+    out = tmp_path / "pic.jpg"
+    result = runner.invoke(app, ["render", "-o", str(out), "--no-sites"])
+    assert result.exit_code == 0, result.output
+    assert out.read_bytes()[:3] == b"\xff\xd8\xff"  # JPEG, not PNG
+    assert _files(tmp_path) == ["pic.jpg"]
+
+
+def test_render_unsupported_suffix_is_an_error(tmp_path):
+    _fails(["render", "-o", str(tmp_path / "pic.xyz")], "pic.xyz", "'.xyz'", ".png")
+    assert _files(tmp_path) == []
+
+
+def test_failed_render_removes_its_temporary_file(tmp_path, monkeypatch):
+    def broken(self, fname, *args, **kwargs):
+        Path(fname).write_bytes(b"partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", broken)
+    out = tmp_path / "t.png"
+    _fails(["render", "-o", str(out), "--no-sites"], str(out), "disk full")
+    assert _files(tmp_path) == []
+
+
+def test_render_below_a_file_is_an_error(tmp_path):
+    (tmp_path / "afile").write_text("keep")
+    out = tmp_path / "afile" / "x.png"
+    _fails(["render", "-o", str(out)], str(out), "is a file, not a folder")
+    assert _files(tmp_path) == ["afile"] and (tmp_path / "afile").read_text() == "keep"
+
+
+@pytest.mark.parametrize("sub", ["", "deeper"])
+def test_export_to_a_file_is_an_error(tmp_path, sub):
+    (tmp_path / "afile").write_text("keep")
+    out = tmp_path / "afile" / sub if sub else tmp_path / "afile"
+    _fails(["export", "-o", str(out)], str(out), "is a file")
+    assert _files(tmp_path) == ["afile"] and (tmp_path / "afile").read_text() == "keep"
+
+
+def test_export_over_a_folder_named_like_the_xml_writes_nothing(tmp_path):
+    (tmp_path / f"{NAME}.xml").mkdir()
+    with pytest.raises(OutputPathError, match="is a folder"):
+        export_mjcf(generate("table", 0), tmp_path)
+    assert _files(tmp_path) == [f"{NAME}.xml"]
+
+
+# --- 8. library folders ------------------------------------------------------------------
+
+
+def test_library_that_is_a_file(tmp_path):
+    afile = tmp_path / "lib.txt"
+    afile.write_text("")
+    with pytest.raises(LibraryFolderError, match="not a folder") as info:
+        list_furniture(afile)
+    assert isinstance(info.value, AssemblerlError) and isinstance(info.value, FileNotFoundError)
+    _fails(["library", "list", "--library", str(afile)], str(afile), "is a file, not a folder")
+    _fails(["library", "show", "x", "--library", str(afile)], "is a file, not a folder")
+    with pytest.raises(LibraryFolderError, match="does not exist"):
+        list_furniture(tmp_path / "missing")
+
+
+def test_only_regular_xml_files_are_furniture(library):
+    (library / "dir.xml").mkdir()
+    assert list_furniture(library) == [NAME]
+    with pytest.raises(UnknownFurnitureError, match=f"known: {NAME}$"):
+        load_furniture("dir", library)
+
+
+def test_empty_library_says_so(tmp_path):
+    result = runner.invoke(app, ["library", "list", "--library", str(tmp_path)])
+    assert result.exit_code == 0
+    assert "0 furniture" in result.output and "no *.xml files" in result.output
+
+
+# --- 9. short paper names ----------------------------------------------------------------
+
+
+def test_short_names_are_resolved_like_the_env(library, tmp_path):
+    """``lack`` means table_lack_0825 (here a renamed copy of the procedural table)."""
+    for path in library.iterdir():
+        if path.name.startswith(NAME):
+            path.rename(library / path.name.replace(NAME, "table_lack_0825"))
+    xml = library / "table_lack_0825.xml"
+    xml.write_text(xml.read_text().replace(f'"{NAME}/', '"table_lack_0825/'))
+    args = ["library", "show", "lack", "--library", str(library), "--no-count"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    out = tmp_path / "lack.png"
+    result = runner.invoke(app, ["render", "lack", "-l", str(library), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    assert out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_unknown_short_name_says_what_it_stands_for():
+    _fails(["library", "show", "lack"], "'table_lack_0825'", "'lack' is short for", NAME)
+
+
+@needs_shared
+def test_short_paper_name_with_the_paper_library():
+    result = runner.invoke(app, ["library", "show", "lack", "--library", str(PAPER), "--no-count"])
+    assert result.exit_code == 0, result.output
+    assert "table_lack_0825" in result.output and "seed part: 4_part4" in result.output
+
+
+def test_library_errors_keep_their_old_types():
+    """Existing callers catch these as ValueError / KeyError / FileNotFoundError."""
+    assert issubclass(FurnitureValueError, ValueError)
+    assert issubclass(InvalidSeedError, KeyError)
+    assert issubclass(LibraryFolderError, FileNotFoundError)
+    assert issubclass(OutputPathError, AssemblerlError)
