@@ -2,11 +2,21 @@
 
 from __future__ import annotations
 
+import json
 import os
 
 import pytest
 
-from assemblerl.experiments import Cell, _one_thread_per_worker, make_grid, parse_tables, run_grid
+from assemblerl.errors import UnknownFurnitureError
+from assemblerl.experiments import (
+    Cell,
+    GridError,
+    _one_thread_per_worker,
+    is_finished,
+    make_grid,
+    parse_tables,
+    run_grid,
+)
 from assemblerl.report import write_report
 from assemblerl.training import TrainConfig, read_metrics
 
@@ -74,3 +84,81 @@ def test_workers_get_one_kdtree_thread_unless_set(monkeypatch):
     with _one_thread_per_worker():
         assert os.environ["OMP_NUM_THREADS"] == "2"
     assert os.environ["OMP_NUM_THREADS"] == "2"
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"seeds": 0}, "seeds must be >= 1"),
+        ({"seeds": -2}, "seeds must be >= 1"),
+        ({"seeds": True}, "seeds must be a count"),
+        ({"seeds": []}, "list of seeds is empty"),
+        ({"seeds": [0, -1]}, "got -1"),
+        ({"furniture": []}, "furniture: the list is empty"),
+        ({"furniture": "lack"}, "furniture must be a list of names"),
+        ({"furniture": ["lack", ""]}, "non-empty string"),
+        ({"rewards": []}, "rewards: the list is empty"),
+        ({"rewards": ["bogus"]}, "unknown reward 'bogus'"),
+        ({"tables": [4]}, "unknown table 4"),
+        ({"tables": []}, "no tables"),
+    ],
+)
+def test_make_grid_rejects_bad_inputs(kwargs, message):
+    arguments = {"tables": [1], "seeds": 1, "furniture": ["proc_stool_s1"]} | kwargs
+    with pytest.raises(GridError, match=message):
+        make_grid(**arguments)
+
+
+@pytest.mark.parametrize(
+    ("cells", "base", "kwargs", "error", "message"),
+    [
+        (CELLS, BASE, {"workers": 0}, GridError, "workers must be .* got 0"),
+        (CELLS, BASE, {"workers": -1}, GridError, "workers must be .* got -1"),
+        (CELLS, BASE, {"address": "auto"}, GridError, "ray backend"),
+        ([], BASE, {}, GridError, "no cells"),
+        ([Cell("nosuch", "assemblerl", 0)], BASE, {}, UnknownFurnitureError, "'nosuch'"),
+        ([Cell("lack", "assemblerl", 0)], BASE, {}, GridError, "'lack' is one of the paper's"),
+        (
+            [Cell("lack", "assemblerl", 0)],
+            BASE.with_overrides(["library=/no/such/folder"]),
+            {},
+            GridError,
+            "library folder '/no/such/folder' does not exist",
+        ),
+        (CELLS, BASE.with_overrides(["registration=bogus"]), {}, GridError, "registration"),
+        ([Cell("proc_stool_s1", "bogus", 0)], BASE, {}, GridError, "unknown reward 'bogus'"),
+        (CELLS + CELLS[:1], BASE, {}, GridError, "share the run directory"),
+    ],
+)
+def test_run_grid_checks_its_inputs_before_writing(
+    tmp_path, monkeypatch, cells, base, kwargs, error, message
+):
+    monkeypatch.delenv("ASSEMBLERL_LIBRARY", raising=False)
+    grid = tmp_path / "grid"
+    with pytest.raises(error, match=message):
+        run_grid(cells, grid, base, **kwargs)
+    assert not grid.exists()
+
+
+def test_run_grid_refuses_folders_in_the_way(tmp_path):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("keep")
+    for grid in (a_file, a_file / "grid"):
+        with pytest.raises(GridError, match="not a folder"):
+            run_grid(CELLS, grid, BASE)
+    grid = tmp_path / "grid"
+    grid.mkdir()
+    cell = grid / CELLS[0].config(BASE).run_name()
+    cell.write_text("not a run")
+    with pytest.raises(GridError, match="run directory exists and is not a folder"):
+        run_grid(CELLS, grid, BASE)
+    assert sorted(p.name for p in grid.iterdir()) == [cell.name]
+
+
+@pytest.mark.parametrize("summary", [b"{{{", b"\xff\xfe", b"[1]", b'{"timesteps": "many"}'])
+def test_a_corrupt_summary_is_not_finished(tmp_path, summary):
+    (tmp_path / "final_model.zip").write_bytes(b"zip")
+    (tmp_path / "summary.json").write_bytes(summary)
+    assert not is_finished(tmp_path, 64)
+    (tmp_path / "summary.json").write_text(json.dumps({"timesteps": 64}))
+    assert is_finished(tmp_path, 64)

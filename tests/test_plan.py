@@ -266,3 +266,67 @@ def test_cli_errors_exit_2(run_dir, tmp_path):
     result = runner.invoke(app, ["assemble", str(broken), "--out", str(tmp_path / "o")])
     assert result.exit_code == 2 and "not a loadable model" in result.output
     assert not (tmp_path / "o").exists()
+
+
+def test_cli_assemble_checks_out_before_playing(run_dir, tmp_path, monkeypatch):
+    import assemblerl.plan
+
+    def no_episode(*args, **kwargs):
+        raise AssertionError("the episode was played before --out was checked")
+
+    monkeypatch.setattr(assemblerl.plan, "make_plan", no_episode)
+    runner, app = CliRunner(), _app()
+    config = run_dir / "config.json"
+    before = config.read_text()
+    for out, message in (
+        (config, "--out exists and is not a folder"),
+        (config / "sub", "not a folder, cannot hold --out"),
+    ):
+        result = runner.invoke(app, ["assemble", str(run_dir), "-o", str(out)])
+        assert result.exit_code == 2, result.output
+        assert "Traceback" not in result.output
+        text = " ".join(result.output.split())
+        assert text.startswith("error:") and str(config) in text and message in text
+    assert config.read_text() == before
+    taken = tmp_path / "taken"
+    (taken / "plan.json").mkdir(parents=True)
+    result = runner.invoke(app, ["assemble", str(run_dir), "-o", str(taken)])
+    assert result.exit_code == 2 and "plan.json: exists and is not a file" in result.output
+
+
+def test_cli_assemble_write_error_exits_2_and_leaves_nothing(run_dir, tmp_path, monkeypatch):
+    import assemblerl.plots
+
+    def disk_full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(assemblerl.plots, "plot_assembly_steps", disk_full)  # after plan.json
+    out = tmp_path / "new" / "assembly"
+    result = CliRunner().invoke(_app(), ["assemble", str(run_dir), "-o", str(out)])
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    text = " ".join(result.output.split())
+    assert text.startswith("error:") and str(out) in text and "No space left" in text
+    assert list(tmp_path.iterdir()) == []  # no staged files, no half-made folders
+
+
+def test_publish_replaces_the_outputs_of_an_earlier_plan(tmp_path):
+    from assemblerl.cli_assemble import publish
+
+    def write(n_steps):
+        def fill(folder):
+            (folder / "plan.json").write_text(f"{n_steps} steps")
+            (folder / "steps").mkdir()
+            for k in range(n_steps + 1):
+                (folder / "steps" / f"step_{k:02d}.png").write_text(str(n_steps))
+
+        return fill
+
+    out = tmp_path / "out"
+    publish(out, write(3))
+    (out / "notes.txt").write_text("mine")
+    publish(out, write(1))
+    assert (out / "plan.json").read_text() == "1 steps"
+    assert sorted(p.name for p in (out / "steps").iterdir()) == ["step_00.png", "step_01.png"]
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "plan.json", "steps"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]

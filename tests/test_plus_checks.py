@@ -45,9 +45,7 @@ def _step(
     dist = np.zeros(len(points), dtype=np.float32)
     measures = Measures(0.0, 0, 0.0, 0.0, len(points), len(target))
     score = Score(measures, np.eye(4), dist, labels, 0, points=points, target=target)
-    return AuditStep(
-        "assemblerl-plus", 0, 1, correct, 5.0, 0.0, 0, score, None, 1, 1.0, area_share
-    )
+    return AuditStep("assemblerl-plus", 0, 1, correct, 5.0, 0.0, 0, score, None, 1, 1.0, area_share)
 
 
 def test_features_of_a_new_board_and_of_a_duplicate(plus_checks):

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
@@ -19,6 +23,91 @@ STEPS_DIR = "steps"
 MEASURES_FILE = "measures.png"
 TRAINING_FILE = "training.png"
 SHEET_FILE = "steps.png"
+OUTPUT_FILES = (PLAN_FILE, SHEET_FILE, MEASURES_FILE, TRAINING_FILE)
+
+
+class OutputFolderError(AssemblerlError, ValueError):
+    """An ``--out`` folder that cannot take the outputs, or a write into it that failed
+    (names the path)."""
+
+
+def check_out(out: Path) -> None:
+    """:class:`OutputFolderError` unless ``out`` is a folder (or can be made one: its
+    nearest existing ancestor is a folder) in which the outputs are files or absent."""
+    if out.exists():
+        if not out.is_dir():
+            raise OutputFolderError(f"{out}: --out exists and is not a folder")
+        for name in OUTPUT_FILES:
+            if (out / name).exists() and not (out / name).is_file():
+                raise OutputFolderError(f"{out / name}: exists and is not a file")
+        steps = out / STEPS_DIR
+        if steps.exists() and not steps.is_dir():
+            raise OutputFolderError(f"{steps}: exists and is not a folder")
+        if steps.is_dir():
+            for path in steps.glob("step_*.png"):
+                if not path.is_file():
+                    raise OutputFolderError(f"{path}: exists and is not a file")
+        return
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise OutputFolderError(f"{parent}: not a folder, cannot hold --out {out}")
+            return
+
+
+def publish(out: Path, write: Callable[[Path], None]) -> None:
+    """Call ``write(folder)`` on a fresh hidden folder beside the outputs, then move what
+    it wrote into ``out`` (a new ``out``: the whole folder at once). On an error nothing
+    is left: no staged files, no half-filled ``out``, no folders made for it. Step pictures
+    of an earlier, longer plan in ``out/steps`` are removed."""
+    check_out(out)
+    made = [p for p in (out, *out.parents) if not p.exists()]  # innermost first
+    staging: Path | None = None
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        home = out if out.is_dir() else out.parent
+        staging = Path(tempfile.mkdtemp(dir=home, prefix=f".{out.name}.tmp-"))
+        write(staging)
+        if not out.exists():
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(staging, 0o777 & ~umask)  # mkdtemp makes 0700 folders
+            os.replace(staging, out)
+            staging = None
+        else:
+            _merge(staging, out)
+    except BaseException as exc:
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
+            staging = None
+        for path in made:
+            if path.is_dir():
+                try:
+                    path.rmdir()
+                except OSError:
+                    break
+        if isinstance(exc, OSError):
+            raise OutputFolderError(f"{out}: cannot write the outputs: {exc}") from exc
+        raise
+    finally:
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
+
+
+def _merge(staging: Path, out: Path) -> None:
+    """Move the staged outputs into the existing folder ``out`` (the plan last)."""
+    steps = out / STEPS_DIR
+    steps.mkdir(exist_ok=True)
+    new = sorted((staging / STEPS_DIR).glob("step_*.png"))
+    for path in new:
+        os.replace(path, steps / path.name)
+    keep = {path.name for path in new}
+    for old in steps.glob("step_*.png"):
+        if old.name not in keep:
+            old.unlink()
+    for name in (SHEET_FILE, MEASURES_FILE, TRAINING_FILE, PLAN_FILE):
+        if (staging / name).exists():
+            os.replace(staging / name, out / name)
 
 
 def _fail(exc: Exception) -> None:
@@ -58,6 +147,7 @@ def assemble_command(
     try:
         if not run_dir.is_dir():
             raise FileNotFoundError(f"{run_dir}: no such run directory")
+        check_out(out)  # before the episode is played
         config = TrainConfig.load(run_dir / CONFIG_FILE)
         # the run's torch threads, as in training: with 2 busy cores the policy's
         # orthogonal initialisation alone takes seconds on more threads than 1
@@ -67,16 +157,21 @@ def assemble_command(
         env.reset(seed=config.seed)
         plan = make_plan(policy, env, deterministic=deterministic)
         rows = read_metrics(run_dir)
-    except (AssemblerlError, ValueError, FileNotFoundError, KeyError) as exc:
+        title = f"{config.furniture} / {config.reward} / {config.algorithm}"
+        steps: list[Path] = []
+
+        def write(folder: Path) -> None:
+            write_plan(plan, folder / PLAN_FILE)
+            steps.extend(plot_assembly_steps(env.furniture, plan, folder / STEPS_DIR))
+            plot_contact_sheet(env.furniture, plan, folder / SHEET_FILE)
+            plot_measures(plan, folder / MEASURES_FILE)
+            plot_training(rows, folder / TRAINING_FILE, title=title)
+
+        publish(out, write)
+    except (AssemblerlError, ValueError, OSError, KeyError) as exc:
         _fail(exc)
     finally:
         torch.set_num_threads(threads)
-    write_plan(plan, out / PLAN_FILE)
-    steps = plot_assembly_steps(env.furniture, plan, out / STEPS_DIR)
-    plot_contact_sheet(env.furniture, plan, out / SHEET_FILE)
-    plot_measures(plan, out / MEASURES_FILE)
-    title = f"{config.furniture} / {config.reward} / {config.algorithm}"
-    plot_training(rows, out / TRAINING_FILE, title=title)
     _print_plan(plan, title)
     console.print(
         f"wrote {out / PLAN_FILE}, {len(steps)} step pictures in {out / STEPS_DIR}, "

@@ -203,7 +203,14 @@ def benchmark_command(
     """Run the paper's experiment grid (finished cells are skipped, killed ones resumed)."""
     import time
 
-    from assemblerl.experiments import PAPER_FURNITURE, make_grid, parse_tables, run_grid
+    from assemblerl.experiments import (
+        PAPER_FURNITURE,
+        check_cells,
+        check_run_options,
+        make_grid,
+        parse_tables,
+        run_grid,
+    )
     from assemblerl.training import TrainConfig
 
     try:
@@ -216,6 +223,8 @@ def benchmark_command(
             encoder=encoder,
             stop_when_solved=stop_when_solved,
         )
+        check_run_options(backend, workers, address)  # (run_grid checks again) so that
+        check_cells(cells, out, base)  # a bad grid prints its error line alone
         console.print(f"{len(cells)} cells -> {out} ({backend} backend)")
         start = time.perf_counter()
         results = run_grid(cells, out, base, backend=backend, workers=workers, address=address)

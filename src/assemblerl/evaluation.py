@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -9,6 +10,11 @@ from typing import Any, Protocol
 import numpy as np
 
 from assemblerl.env.assembly_env import AssemblyEnv
+from assemblerl.errors import AssemblerlError
+
+
+class EvaluationError(AssemblerlError, ValueError):
+    """A bad evaluation setting (names it), e.g. fewer than one episode."""
 
 
 class Policy(Protocol):
@@ -95,6 +101,8 @@ class EvaluationRow:
 
 
 def summarize(mode: str, results: list[EpisodeResult]) -> EvaluationRow:
+    if not results:
+        raise EvaluationError(f"{mode}: no episodes to summarize")
     rewards = [r.total_reward for r in results]
     return EvaluationRow(
         mode=mode,
@@ -113,7 +121,10 @@ def evaluate_policy(
     policy: Policy, env: AssemblyEnv, episodes: int = 10, seed: int = 0
 ) -> list[EvaluationRow]:
     """A deterministic episode (with fixed initial poses every deterministic episode is
-    the same) and ``episodes`` sampled ones, the action sampling seeded by ``seed``."""
+    the same) and ``episodes`` sampled ones, the action sampling seeded by ``seed``.
+    :class:`EvaluationError` if ``episodes`` is not a whole number >= 1."""
+    if not isinstance(episodes, numbers.Integral) or isinstance(episodes, bool) or episodes < 1:
+        raise EvaluationError(f"episodes must be a whole number >= 1, got {episodes!r}")
     deterministic = [run_episode(policy, env, deterministic=True)]
     if hasattr(policy, "set_random_seed"):
         policy.set_random_seed(seed)

@@ -13,6 +13,7 @@ a local Ray instance. Ray is the distributed engine; no scheduler is written her
 from __future__ import annotations
 
 import json
+import numbers
 import os
 from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -22,12 +23,19 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from assemblerl.presets import SHORT_NAMES
+from assemblerl.env.assembly_env import LIBRARY_ENV, _default_library
+from assemblerl.errors import AssemblerlError, UnknownFurnitureError
+from assemblerl.features.encoders import ENCODERS
+from assemblerl.furniture.library import furniture_path
+from assemblerl.furniture.procedural import default_library_names, is_procedural_name
+from assemblerl.presets import SHORT_NAMES, resolve_name
+from assemblerl.reward import REWARDS, reward_names
+from assemblerl.reward.scoring import REGISTRATION_MODES
 from assemblerl.training import (
-    FINAL_MODEL,
     SUMMARY_FILE,
     TrainConfig,
     atomic_write_text,
+    run_finished,
     train,
 )
 
@@ -42,6 +50,12 @@ PAPER_FURNITURE = tuple(SHORT_NAMES)
 """The 11 paper furniture (short names) in Table I's order of this package."""
 
 BACKENDS = ("local", "ray")
+GRID_FILE = "grid.json"
+
+
+class GridError(AssemblerlError, ValueError):
+    """An experiment grid that cannot be built or run: names the input at fault. Raised
+    before anything is written."""
 
 
 @dataclass(frozen=True, order=True)
@@ -71,11 +85,43 @@ def parse_tables(table: str) -> list[int]:
         return sorted(TABLE_REWARDS)
     try:
         number = int(table)
-    except ValueError:
+    except (TypeError, ValueError):
         number = -1
     if number not in TABLE_REWARDS:
-        raise ValueError(f"unknown table {table!r}; valid: 1, 2, 3, all")
+        raise GridError(f"unknown table {table!r}; valid: 1, 2, 3, all")
     return [number]
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _seed_list(seeds: int | Sequence[int]) -> list[int]:
+    if _is_int(seeds):
+        if seeds < 1:
+            raise GridError(f"seeds must be >= 1 (the seeds 0..seeds-1 of every cell), got {seeds}")
+        return list(range(int(seeds)))
+    if isinstance(seeds, (str, bytes)) or not isinstance(seeds, Iterable):
+        raise GridError(f"seeds must be a count >= 1 or a list of seeds, got {seeds!r}")
+    seed_list = list(seeds)
+    if not seed_list:
+        raise GridError("seeds: the list of seeds is empty")
+    for seed in seed_list:
+        if not _is_int(seed) or seed < 0:
+            raise GridError(f"seeds: every seed must be a whole number >= 0, got {seed!r}")
+    return [int(s) for s in seed_list]
+
+
+def _names(values: object, what: str) -> list[str]:
+    if isinstance(values, (str, bytes)) or not isinstance(values, Iterable):
+        raise GridError(f"{what} must be a list of names, got {values!r}")
+    names = list(values)
+    if not names:
+        raise GridError(f"{what}: the list is empty; give at least one name")
+    for name in names:
+        if not isinstance(name, str) or not name.strip():
+            raise GridError(f"{what}: every name must be a non-empty string, got {name!r}")
+    return names
 
 
 def make_grid(
@@ -85,11 +131,27 @@ def make_grid(
     rewards: Sequence[str] | None = None,
 ) -> list[Cell]:
     """Every (furniture, reward, seed) cell of ``tables``, without duplicates (the
-    ``assemblerl`` cells are shared by all three tables)."""
-    seed_list = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
-    chosen = rewards or [r for t in tables for r in TABLE_REWARDS[t]]
+    ``assemblerl`` cells are shared by all three tables). ``rewards`` replaces the
+    tables' rewards. :class:`GridError` names an unknown table or reward, a seed count
+    below 1 or an empty list (the furniture names are checked by :func:`run_grid`, which
+    knows the library)."""
+    table_list = list(tables)
+    for table in table_list:
+        if not _is_int(table) or table not in TABLE_REWARDS:
+            raise GridError(f"unknown table {table!r}; valid: {sorted(TABLE_REWARDS)}")
+    seed_list = _seed_list(seeds)
+    furniture_list = _names(furniture, "furniture")
+    if rewards is None:
+        if not table_list:
+            raise GridError(f"no tables: give at least one of {sorted(TABLE_REWARDS)}")
+        chosen = [r for t in table_list for r in TABLE_REWARDS[t]]
+    else:
+        chosen = _names(rewards, "rewards")
+    for reward in chosen:
+        if reward not in REWARDS:
+            raise GridError(f"unknown reward {reward!r}; valid: {reward_names()}")
     names = list(dict.fromkeys(chosen))
-    return sorted({Cell(f, r, s) for f in furniture for r in names for s in seed_list})
+    return sorted({Cell(f, r, s) for f in furniture_list for r in names for s in seed_list})
 
 
 def cell_dir(grid_dir: Path, cell: Cell, base: TrainConfig) -> Path:
@@ -98,15 +160,9 @@ def cell_dir(grid_dir: Path, cell: Cell, base: TrainConfig) -> Path:
 
 def is_finished(run_dir: Path, steps: int) -> bool:
     """The run wrote its final model and its summary counts at least ``steps`` steps
-    (or stopped early because it solved the furniture)."""
-    summary = Path(run_dir) / SUMMARY_FILE
-    if not (Path(run_dir) / FINAL_MODEL).is_file() or not summary.is_file():
-        return False
-    try:
-        data = json.loads(summary.read_text())
-    except json.JSONDecodeError:
-        return False
-    return data.get("timesteps", 0) >= steps or data.get("first_solved_step") is not None
+    (or stopped early because it solved the furniture); an unreadable or malformed
+    summary is not finished (the cell is trained again: it resumes)."""
+    return run_finished(run_dir, steps)
 
 
 def run_cell(cell: Cell, grid_dir: str, base: dict[str, Any]) -> CellResult:
@@ -120,6 +176,96 @@ def run_cell(cell: Cell, grid_dir: str, base: dict[str, Any]) -> CellResult:
     return CellResult(cell, str(run_dir), skipped, summary)
 
 
+def check_run_options(
+    backend: str = "local", workers: int | None = None, address: str | None = None
+) -> None:
+    """:class:`GridError` for an unknown backend, ``workers`` below 1 (None: one per
+    core) or an ``address`` without the Ray backend."""
+    if backend not in BACKENDS:
+        raise GridError(f"unknown backend {backend!r}; valid: {list(BACKENDS)}")
+    if workers is not None and (not _is_int(workers) or workers < 1):
+        raise GridError(
+            f"workers must be a whole number >= 1 (leave it out for one per core), got {workers!r}"
+        )
+    if address is not None and backend != "ray":
+        raise GridError(f"address {address!r} needs the ray backend, not {backend!r}")
+
+
+def _check_furniture(name: str, library: str | os.PathLike[str] | None) -> None:
+    """The names the env resolves (short paper names, library, procedural names), without
+    loading anything."""
+    if not isinstance(name, str) or not name.strip():
+        raise GridError(f"furniture names must be non-empty strings, got {name!r}")
+    if library is not None and not Path(library).is_dir():
+        raise GridError(f"library folder {str(library)!r} does not exist (furniture {name!r})")
+    xml = resolve_name(name)
+    try:
+        if furniture_path(xml, library) is None and not is_procedural_name(xml):
+            raise UnknownFurnitureError(xml, default_library_names())
+    except UnknownFurnitureError as exc:
+        if library is None and xml in SHORT_NAMES.values():
+            raise GridError(
+                f"furniture {name!r} is one of the paper's ({xml}): give the folder of its "
+                f"XMLs (--library, or the {LIBRARY_ENV} variable)"
+            ) from exc
+        raise
+
+
+def check_cells(cells: Sequence[Cell], grid_dir: str | os.PathLike[str], base: TrainConfig) -> None:
+    """:class:`GridError` (or :class:`UnknownFurnitureError`) for a grid that cannot run:
+    no cells, an unknown furniture (or one that needs a library), reward, registration,
+    encoder or scatter, two cells sharing a run directory, or a grid directory (or run
+    directory) that is in the way."""
+    if not cells:
+        raise GridError("the grid has no cells")
+    checked: set[tuple[Any, ...]] = set()
+    owners: dict[Path, Cell] = {}
+    for cell in cells:
+        if not isinstance(cell, Cell):
+            raise GridError(f"not a grid cell: {cell!r}")
+        config = cell.config(base)
+        args = config.env_arguments()
+        if args["reward"] not in REWARDS:
+            raise GridError(f"unknown reward {args['reward']!r}; valid: {reward_names()}")
+        if args["registration"] not in REGISTRATION_MODES:
+            raise GridError(
+                f"unknown registration {args['registration']!r}; valid: {list(REGISTRATION_MODES)}"
+            )
+        if isinstance(args["encoder"], str) and args["encoder"] not in ENCODERS:
+            raise GridError(f"unknown encoder {args['encoder']!r}; valid: {sorted(ENCODERS)}")
+        if args["scatter"] not in ("fixed", "episode"):
+            raise GridError(f"scatter must be 'fixed' or 'episode', got {args['scatter']!r}")
+        library = _default_library(args["library"])
+        key = (args["furniture"], None if library is None else str(library))
+        if key not in checked:
+            _check_furniture(args["furniture"], library)
+            checked.add(key)
+        run_dir = Path(grid_dir) / config.run_name()
+        if run_dir in owners:
+            raise GridError(f"cells {owners[run_dir]} and {cell} share the run directory {run_dir}")
+        owners[run_dir] = cell
+    _check_folder(Path(grid_dir), "grid directory")
+    grid_file = Path(grid_dir) / GRID_FILE
+    if grid_file.exists() and not grid_file.is_file():
+        raise GridError(f"{grid_file}: exists and is not a file")
+    for run_dir in owners:
+        if run_dir.exists() and not run_dir.is_dir():
+            raise GridError(f"{run_dir}: a cell's run directory exists and is not a folder")
+
+
+def _check_folder(folder: Path, what: str) -> None:
+    """``folder`` is a folder or can be made one (its nearest existing ancestor is)."""
+    if folder.exists():
+        if not folder.is_dir():
+            raise GridError(f"{folder}: the {what} exists and is not a folder")
+        return
+    for parent in folder.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise GridError(f"{parent}: not a folder, cannot hold the {what} {folder}")
+            return
+
+
 def run_grid(
     cells: Sequence[Cell],
     grid_dir: str | os.PathLike[str],
@@ -129,19 +275,22 @@ def run_grid(
     address: str | None = None,
 ) -> list[CellResult]:
     """Run ``cells`` (each a training run of ``base`` with the cell's furniture, reward
-    and seed) on ``backend``; returns their results in the order of ``cells``."""
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r}; valid: {list(BACKENDS)}")
+    and seed) on ``backend`` with ``workers`` parallel runs (None: one per core); returns
+    their results in the order of ``cells``. The inputs are checked
+    (:func:`check_run_options`, :func:`check_cells`) before anything is written."""
+    check_run_options(backend, workers, address)
+    cells = list(cells)
     grid_dir = Path(grid_dir)
+    check_cells(cells, grid_dir, base)
     grid_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(
-        grid_dir / "grid.json",
+        grid_dir / GRID_FILE,
         json.dumps({"base": asdict(base), "cells": [asdict(c) for c in cells]}, indent=2),
     )
     base_dict = asdict(base)
     if backend == "ray":
         return _run_ray(cells, str(grid_dir), base_dict, address, workers)
-    n = workers or os.cpu_count() or 1
+    n = workers if workers is not None else (os.cpu_count() or 1)
     if n == 1:
         return [run_cell(c, str(grid_dir), base_dict) for c in cells]
     # spawn: torch and forked worker processes do not mix

@@ -5,16 +5,28 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
+import os
+import tempfile
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from assemblerl.complexity import n_sequences
+from assemblerl.errors import AssemblerlError
 from assemblerl.experiments import TABLE_REWARDS
 from assemblerl.presets import SHORT_NAMES
-from assemblerl.training import CONFIG_FILE, SUMMARY_FILE, atomic_write_text, read_metrics
+from assemblerl.training import (
+    CONFIG_FILE,
+    METRICS_FILE,
+    SUMMARY_FILE,
+    RunDirectoryError,
+    atomic_write_text,
+    read_metrics,
+)
 
 # Paper, Table I: (parts, correct sequences, all sequences, SR_con as (k, N-1))
 PAPER_TABLE1: dict[str, tuple[int, str, str, tuple[int, int]]] = {
@@ -41,6 +53,15 @@ PAPER_TABLE2 = {
 }
 PAPER_TABLE3 = {"bl1": (10, 35), "bl2": (2, 8), "assemblerl": (9, 34)}
 _XML_TO_SHORT = {xml: short for short, xml in SHORT_NAMES.items()}
+REPORT_FILES = ("results.csv", "curves.png", "rewards.png", "report.md")
+"""What :func:`write_report` writes (all of them or, on an error, none)."""
+CURVE_COLUMNS = ("timesteps", "sr_con")
+"""The ``metrics.csv`` columns the learning curves need."""
+
+
+class ReportError(AssemblerlError, ValueError):
+    """A grid directory or report folder that cannot be used (names it). A bad file in
+    one of the grid's runs is a :class:`~assemblerl.training.RunDirectoryError`."""
 
 
 @dataclass(frozen=True)
@@ -63,31 +84,121 @@ class RunRecord:
         return self.sr_con * (self.n_parts - 1)
 
 
-def collect(grid_dir: str | Path) -> list[RunRecord]:
-    """Every finished-or-not run directory under ``grid_dir`` that has a summary."""
-    records = []
-    for summary_path in sorted(Path(grid_dir).glob(f"*/{SUMMARY_FILE}")):
-        run = summary_path.parent
-        config = json.loads((run / CONFIG_FILE).read_text())
-        summary = json.loads(summary_path.read_text())
-        last = summary.get("last_evaluation") or {}
-        name = _XML_TO_SHORT.get(config["furniture"], config["furniture"])
-        records.append(
-            RunRecord(
-                furniture=name,
-                reward=config["reward"],
-                seed=config["seed"],
-                n_parts=summary["n_parts"],
-                sr_con=float(last.get("sr_con", 0.0)),
-                sr_a=float(last.get("sr_a", 0.0)),
-                timesteps=int(summary["timesteps"]),
-                wall_time=float(summary["wall_time"]),
-                first_solved_step=summary.get("first_solved_step"),
-                first_solved_seconds=summary.get("first_solved_seconds"),
-                run_dir=run,
-            )
+def _read_object(path: Path, what: str) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise RunDirectoryError(f"{path}: no such file (the run's {what})") from None
+    except (OSError, ValueError) as exc:  # ValueError: bad JSON or not UTF-8
+        raise RunDirectoryError(f"{path}: cannot read the run's {what}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise RunDirectoryError(
+            f"{path}: the run's {what} is not a JSON object (got {type(data).__name__})"
         )
-    return records
+    return data
+
+
+_KINDS = {
+    "name": "a non-empty string",
+    "int": "a whole number",
+    "count": "a whole number >= 0",
+    "parts": "a whole number >= 2",
+    "seconds": "a finite number >= 0",
+    "rate": "a number in [0, 1]",
+}
+
+
+def _valid(value: Any, kind: str) -> bool:
+    if kind == "name":
+        return isinstance(value, str) and bool(value.strip())
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    if kind in ("int", "count", "parts"):
+        whole = isinstance(value, int) or (math.isfinite(value) and float(value).is_integer())
+        return whole and value >= {"int": -math.inf, "count": 0, "parts": 2}[kind]
+    if kind == "seconds":
+        return math.isfinite(value) and value >= 0
+    return 0.0 <= value <= 1.0  # rate
+
+
+def _value(
+    data: dict[str, Any], key: str, kind: str, path: Path, optional: bool = False, within: str = ""
+) -> Any:
+    """``data[key]`` if it is of ``kind`` (None for a missing or null optional one);
+    ``within``: the key of ``data`` in the file, for the message."""
+    shown_key = f"{within}.{key}" if within else key
+    if key not in data or (optional and data[key] is None):
+        if optional:
+            return None
+        raise RunDirectoryError(f"{path}: no {shown_key!r} (needs {_KINDS[kind]})")
+    value = data[key]
+    if not _valid(value, kind):
+        shown = repr(value)
+        shown = shown if len(shown) <= 60 else shown[:57] + "..."
+        raise RunDirectoryError(f"{path}: {shown_key!r} must be {_KINDS[kind]}, got {shown}")
+    return value
+
+
+def _record(run: Path) -> RunRecord:
+    """The record of one run directory; :class:`RunDirectoryError` names a missing,
+    unreadable or malformed ``config.json`` or ``summary.json`` and the key at fault."""
+    config_path, summary_path = run / CONFIG_FILE, run / SUMMARY_FILE
+    config = _read_object(config_path, "config")
+    summary = _read_object(summary_path, "summary")
+    furniture = _value(config, "furniture", "name", config_path)
+    last = summary.get("last_evaluation")
+    if last is None:
+        last = {}
+    elif not isinstance(last, dict):
+        raise RunDirectoryError(
+            f"{summary_path}: 'last_evaluation' must be a JSON object or null, "
+            f"got {type(last).__name__}"
+        )
+    sr_con, sr_a = (
+        _value(last, key, "rate", summary_path, optional=True, within="last_evaluation")
+        for key in ("sr_con", "sr_a")
+    )
+    first_step = _value(summary, "first_solved_step", "count", summary_path, optional=True)
+    first_seconds = _value(summary, "first_solved_seconds", "seconds", summary_path, optional=True)
+    return RunRecord(
+        furniture=_XML_TO_SHORT.get(furniture, furniture),
+        reward=_value(config, "reward", "name", config_path),
+        seed=int(_value(config, "seed", "int", config_path)),
+        n_parts=int(_value(summary, "n_parts", "parts", summary_path)),
+        sr_con=float(sr_con or 0.0),
+        sr_a=float(sr_a or 0.0),
+        timesteps=int(_value(summary, "timesteps", "count", summary_path)),
+        wall_time=float(_value(summary, "wall_time", "seconds", summary_path)),
+        first_solved_step=None if first_step is None else int(first_step),
+        first_solved_seconds=None if first_seconds is None else float(first_seconds),
+        run_dir=run,
+    )
+
+
+def collect(grid_dir: str | Path) -> list[RunRecord]:
+    """Every finished-or-not run directory under ``grid_dir`` that has a summary.
+
+    :raises RunDirectoryError: naming a run's missing or corrupt ``config.json`` or
+        ``summary.json``, or the key in it that is missing or of the wrong type."""
+    return [_record(path.parent) for path in sorted(Path(grid_dir).glob(f"*/{SUMMARY_FILE}"))]
+
+
+def read_curve(run_dir: str | Path) -> list[dict[str, float]]:
+    """The rows of a run's ``metrics.csv`` (empty if it has none yet), checked for the
+    columns of the learning curves; :class:`RunDirectoryError` names a corrupt file."""
+    path = Path(run_dir) / METRICS_FILE
+    try:
+        rows = read_metrics(Path(run_dir))
+    except RunDirectoryError:
+        raise
+    except (OSError, ValueError, TypeError, csv.Error) as exc:
+        # ValueError: a value that is not a number (or not UTF-8); TypeError: a short row
+        raise RunDirectoryError(f"{path}: cannot read the run's metrics: {exc}") from exc
+    for number, row in enumerate(rows, start=1):
+        missing = [key for key in CURVE_COLUMNS if key not in row]
+        if missing:
+            raise RunDirectoryError(f"{path}: row {number} has no {', '.join(missing)} column")
+    return rows
 
 
 def _by(records, *keys):
@@ -170,30 +281,35 @@ def _table1(records) -> str:
     return out.getvalue()
 
 
-def write_csv(records: list[RunRecord], path: Path) -> None:
+CSV_FIELDS = (
+    "furniture",
+    "reward",
+    "seed",
+    "n_parts",
+    "sr_con",
+    "sr_a",
+    "timesteps",
+    "wall_time",
+    "first_solved_step",
+    "first_solved_seconds",
+    "run_dir",
+)
+
+
+def _csv_text(records: list[RunRecord]) -> str:
     buffer = io.StringIO()
-    fields = [
-        "furniture",
-        "reward",
-        "seed",
-        "n_parts",
-        "sr_con",
-        "sr_a",
-        "timesteps",
-        "wall_time",
-        "first_solved_step",
-        "first_solved_seconds",
-        "run_dir",
-    ]
-    writer = csv.DictWriter(buffer, fieldnames=fields)
+    writer = csv.DictWriter(buffer, fieldnames=CSV_FIELDS)
     writer.writeheader()
     for r in records:
-        writer.writerow({f: getattr(r, f) for f in fields})
-    atomic_write_text(path, buffer.getvalue())
+        writer.writerow({f: getattr(r, f) for f in CSV_FIELDS})
+    return buffer.getvalue()
 
 
-def plot_curves(records: list[RunRecord], out: Path) -> Path:
-    """Per furniture: deterministic SR_con vs steps, one line per reward (mean of seeds)."""
+def write_csv(records: list[RunRecord], path: Path) -> None:
+    atomic_write_text(path, _csv_text(records))
+
+
+def _curves_figure(records: list[RunRecord], curves: dict[Path, list[dict[str, float]]]):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -207,13 +323,13 @@ def plot_curves(records: list[RunRecord], out: Path) -> Path:
         for (reward,), runs in sorted(
             _by([r for r in records if r.furniture == name], "reward").items()
         ):
-            curves = [read_metrics(r.run_dir) for r in runs]
-            curves = [c for c in curves if c]
-            if not curves:
+            found = [curves[r.run_dir] for r in runs]
+            found = [c for c in found if c]
+            if not found:
                 continue
-            length = min(len(c) for c in curves)
-            steps = [c[i]["timesteps"] for i in range(length) for c in curves[:1]]
-            values = np.mean([[c[i]["sr_con"] for i in range(length)] for c in curves], axis=0)
+            length = min(len(c) for c in found)
+            steps = [c[i]["timesteps"] for i in range(length) for c in found[:1]]
+            values = np.mean([[c[i]["sr_con"] for i in range(length)] for c in found], axis=0)
             ax.plot(steps, values, marker="o", markersize=3, label=reward)
         ax.set_title(name)
         ax.set_xlabel("environment steps")
@@ -221,13 +337,28 @@ def plot_curves(records: list[RunRecord], out: Path) -> Path:
         ax.set_ylim(-0.05, 1.05)
     for ax in list(axes.flat)[len(names) :]:
         ax.axis("off")
-    axes.flat[0].legend(fontsize=7)
+    if axes.flat[0].get_legend_handles_labels()[0]:
+        axes.flat[0].legend(fontsize=7)
     fig.tight_layout()
-    return _save(fig, out)
+    return fig
 
 
-def plot_bars(records: list[RunRecord], out: Path) -> Path:
-    """SR_a and SR_con (share of the grid's furniture / connections) per reward."""
+def _read_curves(records: list[RunRecord]) -> dict[Path, list[dict[str, float]]]:
+    return {r.run_dir: read_curve(r.run_dir) for r in records}
+
+
+def plot_curves(
+    records: list[RunRecord],
+    out: Path,
+    curves: dict[Path, list[dict[str, float]]] | None = None,
+) -> Path:
+    """Per furniture: deterministic SR_con vs steps, one line per reward (mean of seeds).
+    ``curves``: the runs' metrics by run directory (default: read with :func:`read_curve`)."""
+    curves = _read_curves(records) if curves is None else curves
+    return _save(_png(_curves_figure(records, curves)), out)
+
+
+def _bars_figure(records: list[RunRecord]):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -246,30 +377,83 @@ def plot_bars(records: list[RunRecord], out: Path) -> Path:
     ax.set_ylabel("success rate (mean over seeds)")
     ax.legend()
     fig.tight_layout()
-    return _save(fig, out)
+    return fig
 
 
-def _save(fig, out: Path) -> Path:
+def plot_bars(records: list[RunRecord], out: Path) -> Path:
+    """SR_a and SR_con (share of the grid's furniture / connections) per reward."""
+    return _save(_png(_bars_figure(records)), out)
+
+
+def _png(fig) -> bytes:
     import matplotlib.pyplot as plt
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(out)
+    try:
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png")
+        return buffer.getvalue()
+    finally:
+        plt.close(fig)
+
+
+def _save(data: bytes, out: Path) -> Path:
+    out = Path(out)
+    _write_all(out.parent, {out.name: data})
     return out
 
 
-def write_report(grid_dir: str | Path, out_dir: str | Path | None = None) -> Path:
-    """Write ``report.md``, ``results.csv``, ``curves.png`` and ``rewards.png``."""
-    grid_dir = Path(grid_dir)
-    out_dir = Path(out_dir) if out_dir is not None else grid_dir
-    records = collect(grid_dir)
-    if not records:
-        raise FileNotFoundError(f"{grid_dir}: no run directories with a {SUMMARY_FILE}")
-    write_csv(records, out_dir / "results.csv")
-    plot_curves(records, out_dir / "curves.png")
-    plot_bars(records, out_dir / "rewards.png")
+def _check_out_dir(out_dir: Path, names: tuple[str, ...] = REPORT_FILES) -> None:
+    """:class:`ReportError` unless ``out_dir`` is (or can be made) a folder in which
+    ``names`` are files or absent."""
+    if out_dir.exists():
+        if not out_dir.is_dir():
+            raise ReportError(f"{out_dir}: the report folder exists and is not a folder")
+        for name in names:
+            path = out_dir / name
+            if path.exists() and not path.is_file():
+                raise ReportError(f"{path}: exists and is not a file")
+        return
+    for parent in out_dir.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ReportError(f"{parent}: not a folder, cannot hold the report {out_dir}")
+            return
+
+
+def _write_all(folder: Path, files: dict[str, bytes]) -> None:
+    """Write every file into ``folder``, or (on an error) none: each goes to a temporary
+    file in ``folder`` first, and they replace their targets only once all are written.
+    Folders made here are removed again on an error."""
+    _check_out_dir(folder, tuple(files))
+    made = [p for p in (folder, *folder.parents) if not p.exists()]  # innermost first
+    staged: dict[Path, Path] = {}
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        umask = os.umask(0)
+        os.umask(umask)
+        for name, data in files.items():
+            fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=".tmp")
+            staged[folder / name] = Path(tmp)
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data)
+            os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files; reports are shared
+        for target, tmp in staged.items():
+            os.replace(tmp, target)
+    except BaseException as exc:
+        for tmp in staged.values():
+            tmp.unlink(missing_ok=True)
+        for path in made:
+            if path.is_dir():
+                try:
+                    path.rmdir()
+                except OSError:
+                    break
+        if isinstance(exc, OSError):
+            raise ReportError(f"{folder}: cannot write the report: {exc}") from exc
+        raise
+
+
+def _markdown(grid_dir: Path, records: list[RunRecord]) -> str:
     total_time = sum(r.wall_time for r in records)
     text = [
         f"# Results of `{grid_dir.name}`\n",
@@ -289,6 +473,32 @@ def write_report(grid_dir: str | Path, out_dir: str | Path | None = None) -> Pat
         _reward_table(records, list(dict.fromkeys(r.reward for r in records)), {}),
         "\n![learning curves](curves.png)\n\n![success per reward](rewards.png)\n",
     ]
-    path = out_dir / "report.md"
-    atomic_write_text(path, "\n".join(text))
-    return path
+    return "\n".join(text)
+
+
+def write_report(grid_dir: str | Path, out_dir: str | Path | None = None) -> Path:
+    """Write ``report.md``, ``results.csv``, ``curves.png`` and ``rewards.png``: all of
+    them, or on an error none. Every run is read and checked first.
+
+    :raises ReportError: ``grid_dir`` or ``out_dir`` is not a folder (or cannot be made one).
+    :raises FileNotFoundError: ``grid_dir`` holds no run with a summary.
+    :raises RunDirectoryError: naming a run's missing or corrupt file, or a bad key in it.
+    """
+    grid_dir = Path(grid_dir)
+    out_dir = Path(out_dir) if out_dir is not None else grid_dir
+    if not grid_dir.is_dir():
+        what = "is not a folder" if grid_dir.exists() else "does not exist"
+        raise ReportError(f"{grid_dir}: the grid directory {what}")
+    _check_out_dir(out_dir)
+    records = collect(grid_dir)
+    if not records:
+        raise FileNotFoundError(f"{grid_dir}: no run directories with a {SUMMARY_FILE}")
+    curves = _read_curves(records)
+    files = {
+        "results.csv": _csv_text(records).encode("utf-8"),
+        "curves.png": _png(_curves_figure(records, curves)),
+        "rewards.png": _png(_bars_figure(records)),
+        "report.md": _markdown(grid_dir, records).encode("utf-8"),
+    }
+    _write_all(out_dir, files)
+    return out_dir / "report.md"

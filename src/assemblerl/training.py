@@ -502,7 +502,8 @@ def run_finished(run_dir: Path, steps: int) -> bool:
     if not isinstance(data, dict):
         return False
     done = data.get("timesteps", 0)
-    return (isinstance(done, int) and done >= steps) or data.get("first_solved_step") is not None
+    counted = isinstance(done, (int, float)) and not isinstance(done, bool)
+    return (counted and done >= steps) or data.get("first_solved_step") is not None
 
 
 def train(

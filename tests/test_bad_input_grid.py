@@ -1,0 +1,299 @@
+"""Bad input to ``report``, ``benchmark`` and ``evaluate``: a typed error naming the file
+or value, exit code 2 with a one-line message, and nothing written."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from assemblerl.cli import app
+from assemblerl.evaluation import EvaluationError, evaluate_policy, summarize
+from assemblerl.report import REPORT_FILES, ReportError, _write_all, write_report
+from assemblerl.training import (
+    CONFIG_FILE,
+    METRIC_FIELDS,
+    METRICS_FILE,
+    SUMMARY_FILE,
+    RunDirectoryError,
+    TrainConfig,
+    make_env_fn,
+    make_model,
+    save_model,
+)
+
+runner = CliRunner()
+FURNITURE = "proc_stool_s1"
+
+
+def _run(grid, name="run1", reward="assemblerl", seed=0):
+    """A run directory as training leaves it, minus the models (the report reads only
+    config, summary and metrics)."""
+    run = grid / name
+    run.mkdir(parents=True)
+    TrainConfig(furniture=FURNITURE, reward=reward, seed=seed, steps=64).save(run / CONFIG_FILE)
+    last = dict.fromkeys(METRIC_FIELDS, 0.0) | {"timesteps": 64, "sr_con": 0.5}
+    summary = {
+        "run": name,
+        "furniture": FURNITURE,
+        "n_parts": 4,
+        "timesteps": 64,
+        "wall_time": 3.5,
+        "first_solved_step": None,
+        "first_solved_seconds": None,
+        "last_evaluation": last,
+    }
+    (run / SUMMARY_FILE).write_text(json.dumps(summary))
+    rows = [",".join(METRIC_FIELDS)]
+    rows += [
+        ",".join(str(step if k == "timesteps" else 0.5) for k in METRIC_FIELDS) for step in (32, 64)
+    ]
+    (run / METRICS_FILE).write_text("\n".join(rows) + "\n")
+    return run
+
+
+@pytest.fixture
+def grid(tmp_path):
+    grid = tmp_path / "grid"
+    _run(grid, "run1")
+    _run(grid, "run2", reward="assemblerl-plus")
+    return grid
+
+
+def _report(grid, *extra):
+    result = runner.invoke(app, ["report", str(grid), *extra])
+    assert "Traceback" not in result.output
+    return result
+
+
+def _failed(result, *fragments):
+    """Exit code 2 and an ``error:`` message (the last output: ``benchmark`` first prints
+    its cell count) naming every fragment, no traceback."""
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    text = " ".join(result.output.split())  # rich wraps long lines
+    assert "error:" in text, text
+    message = text[text.index("error:") :]
+    for fragment in fragments:
+        assert fragment in message, (fragment, message)
+
+
+def _nothing_written(folder):
+    assert not [p for p in folder.iterdir() if p.name in REPORT_FILES or p.name.startswith(".")]
+
+
+# --------------------------------------------------------------------------- report
+
+
+def test_report_of_a_grid_writes_every_file_and_no_temporary_one(grid):
+    result = _report(grid)
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in grid.iterdir() if p.is_file()) == sorted(REPORT_FILES)
+    assert not [p for p in grid.iterdir() if p.name.startswith(".")]
+
+
+@pytest.mark.parametrize(
+    ("summary", "fragment"),
+    [
+        ({}, "'n_parts'"),
+        ({"n_parts": "five"}, "'n_parts' must be a whole number >= 2, got 'five'"),
+        ({"n_parts": 4, "timesteps": 64, "wall_time": "soon"}, "'wall_time'"),
+        (
+            {"n_parts": 4, "timesteps": 64, "wall_time": 1.0, "last_evaluation": [1]},
+            "last_evaluation",
+        ),
+        (
+            {"n_parts": 4, "timesteps": 64, "wall_time": 1.0, "last_evaluation": {"sr_con": "x"}},
+            "'last_evaluation.sr_con'",
+        ),
+        ([1, 2], "not a JSON object"),
+    ],
+)
+def test_report_names_a_summary_with_missing_keys_or_wrong_types(grid, summary, fragment):
+    (grid / "run2" / SUMMARY_FILE).write_text(json.dumps(summary))
+    result = _report(grid)
+    _failed(result, str(grid / "run2" / SUMMARY_FILE), fragment)
+    _nothing_written(grid)
+
+
+@pytest.mark.parametrize(
+    ("change", "fragment"),
+    [
+        ({"reward": None}, "'reward'"),
+        ({"seed": "abc"}, "'seed'"),
+        ({"furniture": 3}, "'furniture'"),
+    ],
+)
+def test_report_names_a_config_with_wrong_types(grid, change, fragment):
+    path = grid / "run1" / CONFIG_FILE
+    path.write_text(json.dumps(json.loads(path.read_text()) | change))
+    with pytest.raises(RunDirectoryError, match=fragment) as info:
+        write_report(grid)
+    assert str(path) in str(info.value)
+    _nothing_written(grid)
+
+
+@pytest.mark.parametrize("name", [CONFIG_FILE, SUMMARY_FILE])
+@pytest.mark.parametrize("content", [b"{{{", b'{"furniture": "\xff\xfe"}', b""])
+def test_report_names_a_corrupt_json_file(grid, name, content):
+    (grid / "run1" / name).write_bytes(content)
+    result = _report(grid)
+    _failed(result, str(grid / "run1" / name))
+    _nothing_written(grid)
+
+
+def test_report_names_a_missing_config(grid):
+    (grid / "run1" / CONFIG_FILE).unlink()
+    _failed(_report(grid), str(grid / "run1" / CONFIG_FILE))
+    _nothing_written(grid)
+
+
+@pytest.mark.parametrize(
+    "metrics",
+    [
+        "timesteps,wall_time\nabc,1\n",
+        ",".join(METRIC_FIELDS) + "\n" + ",".join(["abc"] * len(METRIC_FIELDS)) + "\n",
+        ",".join(METRIC_FIELDS) + "\n1,2\n",
+    ],
+)
+def test_report_with_corrupt_metrics_writes_nothing_and_keeps_the_old_report(grid, metrics):
+    assert _report(grid).exit_code == 0
+    before = {name: (grid / name).read_bytes() for name in REPORT_FILES}
+    summary = grid / "run1" / SUMMARY_FILE  # a new results.csv and report.md would differ
+    summary.write_text(json.dumps(json.loads(summary.read_text()) | {"wall_time": 99.0}))
+    (grid / "run2" / METRICS_FILE).write_text(metrics)
+    result = _report(grid)
+    _failed(result, str(grid / "run2" / METRICS_FILE))
+    assert {name: (grid / name).read_bytes() for name in REPORT_FILES} == before
+    assert not [p for p in grid.iterdir() if p.name.startswith(".")]
+
+
+def test_report_with_corrupt_metrics_writes_no_results_csv(grid, tmp_path):
+    (grid / "run1" / METRICS_FILE).write_text("timesteps,wall_time\nabc,1\n")
+    out = tmp_path / "report"
+    _failed(_report(grid, "--out", str(out)), str(grid / "run1" / METRICS_FILE))
+    assert not out.exists()
+    _nothing_written(grid)
+
+
+def test_report_folders_in_the_way(grid, tmp_path):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("keep")
+    _failed(_report(grid, "--out", str(a_file)), str(a_file), "not a folder")
+    _failed(_report(grid, "--out", str(a_file / "sub")), str(a_file), "not a folder")
+    assert a_file.read_text() == "keep"
+    _failed(_report(a_file), str(a_file), "not a folder")
+    _failed(_report(tmp_path / "nope"), str(tmp_path / "nope"), "does not exist")
+    (grid / "curves.png").mkdir()
+    _failed(_report(grid), str(grid / "curves.png"), "not a file")
+    assert sorted(p.name for p in grid.iterdir()) == ["curves.png", "run1", "run2"]
+    with pytest.raises(ReportError):
+        write_report(grid)
+
+
+def test_a_failing_write_leaves_no_file_and_no_folder(tmp_path, monkeypatch):
+    import tempfile
+
+    real, calls = tempfile.mkstemp, []
+
+    def mkstemp(*args, **kwargs):
+        calls.append(args)
+        if len(calls) == 2:
+            raise OSError(28, "No space left on device")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
+    target = tmp_path / "new" / "report"
+    with pytest.raises(ReportError, match="No space left"):
+        _write_all(target, {"a.csv": b"1", "b.md": b"2"})
+    assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------- benchmark
+
+
+BENCH_CASES = [
+    (["--seeds", "0"], ["seeds must be >= 1", "got 0"]),
+    (["--seeds", "-2"], ["seeds must be >= 1", "got -2"]),
+    (["--workers", "-1"], ["workers must be", "got -1"]),
+    (["--workers", "0"], ["workers must be", "got 0"]),
+    (["--steps", "0"], ["steps"]),
+    (["--steps", "-5"], ["steps"]),
+    (["--table", "4"], ["unknown table '4'"]),
+    (["--furniture", "nosuch"], ["unknown furniture 'nosuch'"]),
+    (["--furniture", "lack"], ["'lack'", "--library"]),
+    (["--registration", "bogus"], ["unknown registration 'bogus'"]),
+    (["--encoder", "bogus"], ["bogus"]),
+    (["--backend", "slurm"], ["unknown backend 'slurm'"]),
+    (["--address", "1.2.3.4:6379"], ["ray backend"]),
+]
+
+
+@pytest.mark.parametrize(("args", "fragments"), BENCH_CASES)
+def test_benchmark_bad_input_writes_nothing(tmp_path, monkeypatch, args, fragments):
+    monkeypatch.delenv("ASSEMBLERL_LIBRARY", raising=False)
+    out = tmp_path / "grid"
+    furniture = [] if "--furniture" in args else ["--furniture", "proc_table_s0"]
+    result = runner.invoke(
+        app, ["benchmark", "--steps", "64", *furniture, *args, "--out", str(out)]
+    )
+    _failed(result, *fragments)
+    assert not out.exists()
+
+
+def test_benchmark_missing_library_and_out_in_the_way(tmp_path, monkeypatch):
+    monkeypatch.delenv("ASSEMBLERL_LIBRARY", raising=False)
+    out = tmp_path / "grid"
+    missing = tmp_path / "no_library"
+    result = runner.invoke(
+        app, ["benchmark", "--furniture", "lack", "--library", str(missing), "--out", str(out)]
+    )
+    _failed(result, str(missing))
+    assert not out.exists()
+    a_file = tmp_path / "a_file"
+    a_file.write_text("keep")
+    for target in (a_file, a_file / "grid"):
+        result = runner.invoke(
+            app,
+            ["benchmark", "--furniture", "proc_table_s0", "--steps", "64", "--out", str(target)],
+        )
+        _failed(result, str(a_file), "not a folder")
+    assert a_file.read_text() == "keep"
+
+
+# --------------------------------------------------------------------------- evaluate
+
+
+@pytest.mark.parametrize("episodes", [0, -3, True, 1.5])
+def test_evaluate_policy_needs_one_episode_or_more(episodes):
+    # checked before any episode: neither policy nor env is touched
+    with pytest.raises(EvaluationError, match="episodes must be a whole number >= 1"):
+        evaluate_policy(None, None, episodes=episodes)  # type: ignore[arg-type]
+    with pytest.raises(EvaluationError, match="no episodes"):
+        summarize("sampled", [])
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A run directory with an untrained policy as best_model.zip (no training)."""
+    run = tmp_path_factory.mktemp("run")
+    config = TrainConfig(furniture=FURNITURE, encoder="descriptor", n_points=2000)
+    config.save(run / CONFIG_FILE)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the policy's orthogonal init is slow on busy threads
+    try:
+        save_model(make_model(config, make_env_fn(config)(), run), run / "best_model.zip")
+    finally:
+        torch.set_num_threads(threads)
+    return run
+
+
+def test_cli_evaluate_rejects_fewer_than_one_episode(run_dir):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # the old 'Mean of empty slice'
+        result = runner.invoke(app, ["evaluate", str(run_dir), "--episodes", "0"])
+    _failed(result, "episodes", "got 0")
+    assert "nan" not in result.output
