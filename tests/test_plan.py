@@ -279,8 +279,8 @@ def test_cli_assemble_checks_out_before_playing(run_dir, tmp_path, monkeypatch):
     config = run_dir / "config.json"
     before = config.read_text()
     for out, message in (
-        (config, "--out exists and is not a folder"),
-        (config / "sub", "not a folder, cannot hold --out"),
+        (config, "config.json: exists and is not a folder (--out)"),
+        (config / "sub", "config.json: not a folder, cannot hold"),
     ):
         result = runner.invoke(app, ["assemble", str(run_dir), "-o", str(out)])
         assert result.exit_code == 2, result.output

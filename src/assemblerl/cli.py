@@ -6,11 +6,12 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
 from assemblerl.cli_assemble import assemble_command
+from assemblerl.cli_console import console
+from assemblerl.cli_console import fail as _fail
 from assemblerl.cli_encoder import encoder_app
 from assemblerl.cli_run import (
     benchmark_command,
@@ -32,7 +33,6 @@ library_app = typer.Typer(
     no_args_is_help=True,
 )
 app.add_typer(library_app, name="library")
-console = Console(width=110)
 
 LibraryOpt = Annotated[
     Optional[Path],  # noqa: UP045 - typer needs Optional here on Python 3.10
@@ -43,12 +43,6 @@ LibraryOpt = Annotated[
 SitesOpt = Annotated[
     int, typer.Option("--sites-per-part", help="Sites per part (distractors pad).")
 ]
-
-
-def _fail(exc: Exception | str) -> None:
-    # one line, whatever its length; the message is text, not rich markup
-    console.print(f"[red]error:[/red] {escape(str(exc))}", soft_wrap=True)
-    raise typer.Exit(2)
 
 
 def _load(name: str, library: Path | None, sites_per_part: int):

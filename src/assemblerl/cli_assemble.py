@@ -11,12 +11,12 @@ from typing import Annotated
 
 import typer
 from rich import box
-from rich.console import Console
 from rich.table import Table
 
+from assemblerl.cli_console import console
+from assemblerl.cli_console import fail as _fail
 from assemblerl.errors import AssemblerlError
-
-console = Console(width=110)
+from assemblerl.files import folder_problem, folders_to_make, remove_folders, shared_mode
 
 PLAN_FILE = "plan.json"
 STEPS_DIR = "steps"
@@ -34,25 +34,11 @@ class OutputFolderError(AssemblerlError, ValueError):
 def check_out(out: Path) -> None:
     """:class:`OutputFolderError` unless ``out`` is a folder (or can be made one: its
     nearest existing ancestor is a folder) in which the outputs are files or absent."""
-    if out.exists():
-        if not out.is_dir():
-            raise OutputFolderError(f"{out}: --out exists and is not a folder")
-        for name in OUTPUT_FILES:
-            if (out / name).exists() and not (out / name).is_file():
-                raise OutputFolderError(f"{out / name}: exists and is not a file")
-        steps = out / STEPS_DIR
-        if steps.exists() and not steps.is_dir():
-            raise OutputFolderError(f"{steps}: exists and is not a folder")
-        if steps.is_dir():
-            for path in steps.glob("step_*.png"):
-                if not path.is_file():
-                    raise OutputFolderError(f"{path}: exists and is not a file")
-        return
-    for parent in out.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise OutputFolderError(f"{parent}: not a folder, cannot hold --out {out}")
-            return
+    steps = out / STEPS_DIR
+    pictures = [p.name for p in steps.glob("step_*.png")] if steps.is_dir() else []
+    problem = folder_problem(out, OUTPUT_FILES) or folder_problem(steps, pictures)
+    if problem:
+        raise OutputFolderError(f"{problem} (--out)")
 
 
 def publish(out: Path, write: Callable[[Path], None]) -> None:
@@ -61,7 +47,7 @@ def publish(out: Path, write: Callable[[Path], None]) -> None:
     is left: no staged files, no half-filled ``out``, no folders made for it. Step pictures
     of an earlier, longer plan in ``out/steps`` are removed."""
     check_out(out)
-    made = [p for p in (out, *out.parents) if not p.exists()]  # innermost first
+    made = folders_to_make(out)
     staging: Path | None = None
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -69,9 +55,7 @@ def publish(out: Path, write: Callable[[Path], None]) -> None:
         staging = Path(tempfile.mkdtemp(dir=home, prefix=f".{out.name}.tmp-"))
         write(staging)
         if not out.exists():
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(staging, 0o777 & ~umask)  # mkdtemp makes 0700 folders
+            os.chmod(staging, shared_mode(0o777))
             os.replace(staging, out)
             staging = None
         else:
@@ -80,12 +64,7 @@ def publish(out: Path, write: Callable[[Path], None]) -> None:
         if staging is not None:
             shutil.rmtree(staging, ignore_errors=True)
             staging = None
-        for path in made:
-            if path.is_dir():
-                try:
-                    path.rmdir()
-                except OSError:
-                    break
+        remove_folders(made)
         if isinstance(exc, OSError):
             raise OutputFolderError(f"{out}: cannot write the outputs: {exc}") from exc
         raise
@@ -108,11 +87,6 @@ def _merge(staging: Path, out: Path) -> None:
     for name in (SHEET_FILE, MEASURES_FILE, TRAINING_FILE, PLAN_FILE):
         if (staging / name).exists():
             os.replace(staging / name, out / name)
-
-
-def _fail(exc: Exception) -> None:
-    console.print(f"[red]error:[/red] {exc}")
-    raise typer.Exit(2)
 
 
 def assemble_command(

@@ -11,9 +11,9 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
-from rich.markup import escape
 
+from assemblerl.cli_console import console
+from assemblerl.cli_console import fail as _fail
 from assemblerl.errors import AssemblerlError
 from assemblerl.features.encoders import default_weights_path
 from assemblerl.features.pointnet2 import load_encoder_weights
@@ -32,18 +32,11 @@ encoder_app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
 )
-console = Console(width=110)
 
 
 @encoder_app.callback()
 def _encoder() -> None:
     """PointNet++ part encoder: pretraining on generated shapes, weights files."""
-
-
-def _fail(exc: Exception) -> None:
-    """One-line ``error: ...`` message (not wrapped, no markup from the message), exit 2."""
-    console.print(f"[red]error:[/red] {escape(str(exc))}", soft_wrap=True)
-    raise typer.Exit(2)
 
 
 def _say(text: str) -> None:

@@ -6,22 +6,16 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
+from assemblerl.cli_console import console
+from assemblerl.cli_console import fail as _fail
 from assemblerl.errors import AssemblerlError
 from assemblerl.furniture.procedural import DEFAULT_FURNITURE
-
-console = Console(width=110)
 
 OptionalPath = Optional[Path]  # noqa: UP045 - typer needs Optional on Python 3.10
 OptionalInt = Optional[int]  # noqa: UP045
 OptionalStr = Optional[str]  # noqa: UP045
-
-
-def _fail(exc: Exception) -> None:
-    console.print(f"[red]error:[/red] {exc}")
-    raise typer.Exit(2)
 
 
 _NOT_SETTINGS = ("out", "resume", "config_file", "overrides")

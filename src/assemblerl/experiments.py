@@ -26,6 +26,7 @@ from typing import Any
 from assemblerl.env.assembly_env import LIBRARY_ENV, _default_library
 from assemblerl.errors import AssemblerlError, UnknownFurnitureError
 from assemblerl.features.encoders import ENCODERS
+from assemblerl.files import folder_problem
 from assemblerl.furniture.library import furniture_path
 from assemblerl.furniture.procedural import default_library_names, is_procedural_name
 from assemblerl.presets import SHORT_NAMES, resolve_name
@@ -255,15 +256,9 @@ def check_cells(cells: Sequence[Cell], grid_dir: str | os.PathLike[str], base: T
 
 def _check_folder(folder: Path, what: str) -> None:
     """``folder`` is a folder or can be made one (its nearest existing ancestor is)."""
-    if folder.exists():
-        if not folder.is_dir():
-            raise GridError(f"{folder}: the {what} exists and is not a folder")
-        return
-    for parent in folder.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise GridError(f"{parent}: not a folder, cannot hold the {what} {folder}")
-            return
+    problem = folder_problem(folder)
+    if problem:
+        raise GridError(f"{problem} (the {what})")
 
 
 def run_grid(

@@ -13,8 +13,6 @@ every picture. Every file is written atomically (temporary file, then replace).
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +28,7 @@ from matplotlib.ticker import MaxNLocator
 from mpl_toolkits.mplot3d import proj3d
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
+from assemblerl.files import atomic_path
 from assemblerl.furniture.model import Furniture
 from assemblerl.plan import AssemblyPlan, PlanStep
 from assemblerl.render import feature_edges, part_color, part_triangles
@@ -54,18 +53,11 @@ class StepStyle:
 
 def _save(fig: plt.Figure, out: str | Path, dpi: int) -> Path:
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(dir=out.parent, prefix=f".{out.stem}.", suffix=".png")
-    os.close(fd)
     try:
-        fig.savefig(name, dpi=dpi)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(name, 0o666 & ~umask)
-        os.replace(name, out)
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp, dpi=dpi, format="png")
     finally:
         plt.close(fig)
-        Path(name).unlink(missing_ok=True)
     return out
 
 

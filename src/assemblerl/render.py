@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -14,6 +12,7 @@ import numpy as np
 from matplotlib.backend_bases import FigureCanvasBase
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
+from assemblerl.files import atomic_path
 from assemblerl.furniture.export import OutputPathError, check_output_file
 from assemblerl.furniture.model import Furniture
 
@@ -127,19 +126,9 @@ def picture_format(out: str | Path) -> str:
 
 
 def _save_figure(fig: plt.Figure, out: Path, fmt: str) -> None:
-    """Write ``fig`` to a temporary file next to ``out`` (same suffix), then rename it;
-    the temporary file is removed on any failure."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=out.suffix)
-    os.close(fd)
-    try:
-        fig.savefig(name, format=fmt)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(name, 0o666 & ~umask)
-        os.replace(name, out)
-    finally:
-        Path(name).unlink(missing_ok=True)
+    """Write ``fig`` to ``out`` atomically (:func:`~assemblerl.files.atomic_path`)."""
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, format=fmt)
 
 
 def _draw_furniture(fig: plt.Figure, furniture: Furniture, show_sites: bool) -> None:

@@ -18,6 +18,7 @@ import numpy as np
 from assemblerl.complexity import n_sequences
 from assemblerl.errors import AssemblerlError
 from assemblerl.experiments import TABLE_REWARDS
+from assemblerl.files import folder_problem, folders_to_make, remove_folders, shared_mode
 from assemblerl.presets import SHORT_NAMES
 from assemblerl.training import (
     CONFIG_FILE,
@@ -405,19 +406,9 @@ def _save(data: bytes, out: Path) -> Path:
 def _check_out_dir(out_dir: Path, names: tuple[str, ...] = REPORT_FILES) -> None:
     """:class:`ReportError` unless ``out_dir`` is (or can be made) a folder in which
     ``names`` are files or absent."""
-    if out_dir.exists():
-        if not out_dir.is_dir():
-            raise ReportError(f"{out_dir}: the report folder exists and is not a folder")
-        for name in names:
-            path = out_dir / name
-            if path.exists() and not path.is_file():
-                raise ReportError(f"{path}: exists and is not a file")
-        return
-    for parent in out_dir.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise ReportError(f"{parent}: not a folder, cannot hold the report {out_dir}")
-            return
+    problem = folder_problem(out_dir, names)
+    if problem:
+        raise ReportError(f"{problem} (the report folder)")
 
 
 def _write_all(folder: Path, files: dict[str, bytes]) -> None:
@@ -425,29 +416,22 @@ def _write_all(folder: Path, files: dict[str, bytes]) -> None:
     file in ``folder`` first, and they replace their targets only once all are written.
     Folders made here are removed again on an error."""
     _check_out_dir(folder, tuple(files))
-    made = [p for p in (folder, *folder.parents) if not p.exists()]  # innermost first
+    made = folders_to_make(folder)
     staged: dict[Path, Path] = {}
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        umask = os.umask(0)
-        os.umask(umask)
         for name, data in files.items():
             fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=".tmp")
             staged[folder / name] = Path(tmp)
             with os.fdopen(fd, "wb") as fh:
                 fh.write(data)
-            os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files; reports are shared
+            os.chmod(tmp, shared_mode())
         for target, tmp in staged.items():
             os.replace(tmp, target)
     except BaseException as exc:
         for tmp in staged.values():
             tmp.unlink(missing_ok=True)
-        for path in made:
-            if path.is_dir():
-                try:
-                    path.rmdir()
-                except OSError:
-                    break
+        remove_folders(made)
         if isinstance(exc, OSError):
             raise ReportError(f"{folder}: cannot write the report: {exc}") from exc
         raise

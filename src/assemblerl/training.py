@@ -25,12 +25,10 @@ import json
 import math
 import numbers
 import os
-import tempfile
 import time
 import types
 import typing
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -48,6 +46,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 from assemblerl.env.assembly_env import AssemblyEnv
 from assemblerl.errors import AssemblerlError
 from assemblerl.evaluation import EpisodeResult, run_episode
+from assemblerl.files import atomic_path
 from assemblerl.furniture.procedural import DEFAULT_FURNITURE
 from assemblerl.policy import policy_kwargs
 
@@ -287,29 +286,13 @@ def read_json(path: Path, what: str) -> Any:
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    with _atomic(Path(path)) as tmp:
+    with atomic_path(path) as tmp:
         tmp.write_text(text)
-
-
-@contextmanager
-def _atomic(path: Path) -> Iterator[Path]:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    os.close(fd)
-    tmp = Path(name)
-    try:
-        yield tmp
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files; results are for sharing
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def save_model(model: BaseAlgorithm, path: Path) -> None:
     """``model.save`` to ``path`` atomically."""
-    with _atomic(Path(path)) as tmp:
+    with atomic_path(path) as tmp:
         model.save(tmp)
 
 

@@ -1,0 +1,77 @@
+"""Writing results safely: atomic files, output folders checked before any work.
+
+Every file the package writes goes through :func:`atomic_path` (a temporary file in the
+target's folder, then ``os.replace``), so a reader never sees half a file and a failure
+leaves the old one. :func:`folder_problem` says, before any work is done, why a folder
+cannot take outputs; :func:`folders_to_make` and :func:`remove_folders` undo the folders
+a failed write made. (The standard library has the pieces but not this combination;
+they are small enough not to warrant another dependency.)
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+
+def shared_mode(mode: int = 0o666) -> int:
+    """``mode`` under the process's umask (``mkstemp`` makes 0600 files, ``mkdtemp``
+    0700 folders; results are for sharing)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return mode & ~umask
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """A temporary path next to ``path`` (same suffix, so writers that pick the format
+    from it still do); once the block has written it, it replaces ``path``. On an error
+    the temporary file is removed and ``path`` is left as it was."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        yield tmp
+        os.chmod(tmp, shared_mode())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def folder_problem(folder: Path, files: Iterable[str] = ()) -> str | None:
+    """Why ``folder`` cannot take outputs named ``files``, or None: it must be a folder
+    in which those names are files or absent, or not exist yet with its nearest existing
+    ancestor a folder."""
+    if folder.exists():
+        if not folder.is_dir():
+            return f"{folder}: exists and is not a folder"
+        for name in files:
+            if (folder / name).exists() and not (folder / name).is_file():
+                return f"{folder / name}: exists and is not a file"
+        return None
+    for parent in folder.parents:
+        if parent.exists():
+            return None if parent.is_dir() else f"{parent}: not a folder, cannot hold {folder}"
+    return None
+
+
+def folders_to_make(folder: Path) -> list[Path]:
+    """``folder`` and its ancestors that do not exist yet, innermost first (what a
+    failed write should remove again, see :func:`remove_folders`)."""
+    return [p for p in (folder, *folder.parents) if not p.exists()]
+
+
+def remove_folders(made: Iterable[Path]) -> None:
+    """Remove the folders of :func:`folders_to_make` again, innermost first, stopping at
+    the first that is not empty."""
+    for path in made:
+        if path.is_dir():
+            try:
+                path.rmdir()
+            except OSError:
+                break
