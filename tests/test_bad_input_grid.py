@@ -70,12 +70,12 @@ def _report(grid, *extra):
 
 
 def _failed(result, *fragments):
-    """Exit code 2 and an ``error:`` message (the last output: ``benchmark`` first prints
-    its cell count) naming every fragment, no traceback."""
+    """Exit code 2 and nothing but an ``error:`` message naming every fragment (no
+    traceback, and ``benchmark`` prints its cell count only for a valid grid)."""
     assert result.exit_code == 2, result.output
     assert "Traceback" not in result.output
-    text = " ".join(result.output.split())  # rich wraps long lines
-    assert "error:" in text, text
+    text = " ".join(result.output.split())
+    assert text.startswith("error:"), text
     message = text[text.index("error:") :]
     for fragment in fragments:
         assert fragment in message, (fragment, message)
@@ -297,3 +297,6 @@ def test_cli_evaluate_rejects_fewer_than_one_episode(run_dir):
         result = runner.invoke(app, ["evaluate", str(run_dir), "--episodes", "0"])
     _failed(result, "episodes", "got 0")
     assert "nan" not in result.output
+    # checked before the run is read: a folder that is no run still fails on --episodes
+    missing = runner.invoke(app, ["evaluate", str(run_dir / "nope"), "--episodes", "-3"])
+    _failed(missing, "--episodes must be >= 1", "got -3")

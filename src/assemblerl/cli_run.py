@@ -137,10 +137,12 @@ def evaluate_command(
     seed: Annotated[int, typer.Option(help="Seed of the action sampling.")] = 0,
 ) -> None:
     """SR_con and SR_a (geometric and label ground truth) of a trained policy."""
-    from assemblerl.evaluation import evaluate_policy
+    from assemblerl.evaluation import EvaluationError, evaluate_policy
     from assemblerl.training import CONFIG_FILE, TrainConfig, load_model, make_env_fn
 
     try:
+        if episodes < 1:  # before the model is loaded (evaluate_policy checks it too)
+            raise EvaluationError(f"--episodes must be >= 1, got {episodes}")
         config = TrainConfig.load(run_dir / CONFIG_FILE)
         policy = load_model(run_dir / model, masked=config.masked)
         env = make_env_fn(config)()
