@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import os
 import tempfile
@@ -26,6 +25,7 @@ from assemblerl.training import (
     SUMMARY_FILE,
     RunDirectoryError,
     atomic_write_text,
+    read_json,
     read_metrics,
 )
 
@@ -86,12 +86,9 @@ class RunRecord:
 
 
 def _read_object(path: Path, what: str) -> dict[str, Any]:
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise RunDirectoryError(f"{path}: no such file (the run's {what})") from None
-    except (OSError, ValueError) as exc:  # ValueError: bad JSON or not UTF-8
-        raise RunDirectoryError(f"{path}: cannot read the run's {what}: {exc}") from exc
+    if not path.exists():
+        raise RunDirectoryError(f"{path}: no such file (the run's {what})")
+    data = read_json(path, f"the run's {what}")
     if not isinstance(data, dict):
         raise RunDirectoryError(
             f"{path}: the run's {what} is not a JSON object (got {type(data).__name__})"
