@@ -14,7 +14,8 @@ from typer.testing import CliRunner
 
 from assemblerl.cli import app
 from assemblerl.errors import AssemblerlError, FurnitureFormatError, UnknownFurnitureError
-from assemblerl.furniture.export import OutputPathError, export_mjcf
+from assemblerl.files import OutputPathError
+from assemblerl.furniture.export import export_mjcf
 from assemblerl.furniture.library import LibraryFolderError, list_furniture, load_furniture
 from assemblerl.furniture.mjcf import load_mjcf
 from assemblerl.furniture.model import Furniture, FurnitureValueError, InvalidSeedError

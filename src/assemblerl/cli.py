@@ -193,7 +193,8 @@ def export(
     sites_per_part: SitesOpt = DEFAULT_SITES_PER_PART,
 ) -> None:
     """Export a furniture (e.g. a procedural one) to the IKEA XML + STL format."""
-    from assemblerl.furniture.export import check_output_folder, export_mjcf
+    from assemblerl.files import check_output_folder
+    from assemblerl.furniture.export import export_mjcf
 
     try:
         check_output_folder(out)  # a bad output path fails before any work

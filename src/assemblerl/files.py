@@ -16,6 +16,8 @@ from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from assemblerl.errors import AssemblerlError
+
 
 def shared_mode(mode: int = 0o666) -> int:
     """``mode`` under the process's umask (``mkstemp`` makes 0600 files, ``mkdtemp``
@@ -43,6 +45,60 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         tmp.unlink(missing_ok=True)
 
 
+class OutputPathError(AssemblerlError, ValueError):
+    """An output path that cannot be written as asked: a folder where a file is wanted,
+    a file where a folder is wanted, a parent that is a file, an unsupported suffix.
+
+    :param path: the output path at fault.
+    :param message: what is wrong with it.
+    """
+
+    def __init__(self, path: object, message: str) -> None:
+        self.path = str(path)
+        self.message = message
+        super().__init__(f"output {self.path!r}: {message}")
+
+
+def blocking_parent(path: Path) -> Path | None:
+    """The nearest existing ancestor of ``path`` (a broken link counts) if it is not a
+    folder, so that nothing can be made below it; else None."""
+    for parent in path.parents:
+        if parent.exists() or parent.is_symlink():
+            return None if parent.is_dir() else parent
+    return None
+
+
+def check_output_file(path: str | os.PathLike[str]) -> Path:
+    """``path`` as a :class:`Path`, if a file can be written there: it is not an existing
+    folder and none of its existing parents is a file (missing ones are created later).
+
+    :raises OutputPathError: naming the path and what is in the way.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise OutputPathError(path, "is a folder; give a file name")
+    _check_parents(path)
+    return path
+
+
+def check_output_folder(path: str | os.PathLike[str]) -> Path:
+    """``path`` as a :class:`Path`, if it is a folder or can be made one.
+
+    :raises OutputPathError: if it is a file or one of its existing parents is.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputPathError(path, "is a file; give a folder to write into")
+    _check_parents(path)
+    return path
+
+
+def _check_parents(path: Path) -> None:
+    parent = blocking_parent(path)
+    if parent is not None:
+        raise OutputPathError(path, f"{str(parent)!r} is a file, not a folder")
+
+
 def folder_problem(folder: Path, files: Iterable[str] = ()) -> str | None:
     """Why ``folder`` cannot take outputs named ``files``, or None: it must be a folder
     in which those names are files or absent, or not exist yet with its nearest existing
@@ -54,10 +110,8 @@ def folder_problem(folder: Path, files: Iterable[str] = ()) -> str | None:
             if (folder / name).exists() and not (folder / name).is_file():
                 return f"{folder / name}: exists and is not a file"
         return None
-    for parent in folder.parents:
-        if parent.exists():
-            return None if parent.is_dir() else f"{parent}: not a folder, cannot hold {folder}"
-    return None
+    parent = blocking_parent(folder)
+    return None if parent is None else f"{parent}: not a folder, cannot hold {folder}"
 
 
 def folders_to_make(folder: Path) -> list[Path]:

@@ -12,8 +12,7 @@ import numpy as np
 from matplotlib.backend_bases import FigureCanvasBase
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-from assemblerl.files import atomic_path
-from assemblerl.furniture.export import OutputPathError, check_output_file
+from assemblerl.files import OutputPathError, atomic_path, check_output_file
 from assemblerl.furniture.model import Furniture
 
 PALETTE = plt.get_cmap("tab10").colors + plt.get_cmap("Set2").colors
@@ -111,7 +110,7 @@ def picture_format(out: str | Path) -> str:
 
     :raises OutputPathError: for a suffix matplotlib cannot write, or an ``out`` that is
         an existing folder or below a file (see
-        :func:`~assemblerl.furniture.export.check_output_file`).
+        :func:`~assemblerl.files.check_output_file`).
     """
     out = check_output_file(out)
     fmt = out.suffix[1:].lower() or "png"
@@ -123,12 +122,6 @@ def picture_format(out: str | Path) -> str:
             + ", ".join(f".{k}" for k in sorted(supported)),
         )
     return fmt
-
-
-def _save_figure(fig: plt.Figure, out: Path, fmt: str) -> None:
-    """Write ``fig`` to ``out`` atomically (:func:`~assemblerl.files.atomic_path`)."""
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, format=fmt)
 
 
 def _draw_furniture(fig: plt.Figure, furniture: Furniture, show_sites: bool) -> None:
@@ -170,7 +163,8 @@ def render_furniture(furniture: Furniture, out: str | Path, show_sites: bool = T
     fig = plt.figure(figsize=(9, 7), dpi=110)
     try:
         _draw_furniture(fig, furniture, show_sites)
-        _save_figure(fig, out, fmt)
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp, format=fmt)
     finally:
         plt.close(fig)
     return out

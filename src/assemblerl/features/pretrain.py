@@ -38,6 +38,7 @@ from assemblerl.features.shapes import (
     check_classes,
     make_dataset,
 )
+from assemblerl.files import blocking_parent
 
 __all__ = [
     "EpochStats",
@@ -374,15 +375,14 @@ def check_output_path(out: str | os.PathLike[str]) -> Path:
             raise PretrainFileError(path, f"{what} is an existing folder, not a file")
         if path.exists() and not path.is_file():
             raise PretrainFileError(path, f"{what} exists and is not a regular file")
-    folder = out.parent
-    while not folder.exists():
-        if folder.is_symlink():  # dangling link: mkdir would fail
-            raise PretrainFileError(folder, "folder is a broken symbolic link")
-        folder = folder.parent
-    if not folder.is_dir():
+    blocked = blocking_parent(out)
+    if blocked is not None and not blocked.exists():  # dangling link: mkdir would fail
+        raise PretrainFileError(blocked, "folder is a broken symbolic link")
+    if blocked is not None:
         raise PretrainFileError(
-            folder, f"is a file, not a folder, so the weights {out} cannot be written in it"
+            blocked, f"is a file, not a folder, so the weights {out} cannot be written in it"
         )
+    folder = next(p for p in out.parents if p.exists())  # where the folders will be made
     if not os.access(folder, os.W_OK | os.X_OK):
         raise PretrainFileError(folder, f"folder is not writable (for the weights {out})")
     return out

@@ -20,61 +20,13 @@ from xml.etree import ElementTree as ET
 
 import numpy as np
 
-from assemblerl.errors import AssemblerlError
+from assemblerl.files import check_output_file, check_output_folder
 from assemblerl.furniture.model import Furniture
 from assemblerl.geometry.transforms import matrix_to_quat_wxyz
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.-]+")
 _REAL_RGBA = "0.9019 0.0980 0.2941 0.3"
 _FAKE_RGBA = "0.2 0.2 0.9 0.3"
-
-
-class OutputPathError(AssemblerlError, ValueError):
-    """An output path that cannot be written as asked: a folder where a file is wanted,
-    a file where a folder is wanted, a parent that is a file, an unsupported suffix.
-
-    :param path: the output path at fault.
-    :param message: what is wrong with it.
-    """
-
-    def __init__(self, path: object, message: str) -> None:
-        self.path = str(path)
-        self.message = message
-        super().__init__(f"output {self.path!r}: {message}")
-
-
-def _check_parents(path: Path) -> None:
-    """The nearest existing ancestor of ``path`` must be a folder."""
-    for parent in path.parents:
-        if parent.exists() or parent.is_symlink():
-            if not parent.is_dir():
-                raise OutputPathError(path, f"{str(parent)!r} is a file, not a folder")
-            return
-
-
-def check_output_file(path: str | Path) -> Path:
-    """``path`` as a :class:`Path`, if a file can be written there: it is not an existing
-    folder and none of its existing parents is a file (missing ones are created later).
-
-    :raises OutputPathError: naming the path and what is in the way.
-    """
-    path = Path(path)
-    if path.is_dir():
-        raise OutputPathError(path, "is a folder; give a file name")
-    _check_parents(path)
-    return path
-
-
-def check_output_folder(path: str | Path) -> Path:
-    """``path`` as a :class:`Path`, if it is a folder or can be made one.
-
-    :raises OutputPathError: if it is a file or one of its existing parents is.
-    """
-    path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise OutputPathError(path, "is a file; give a folder to write into")
-    _check_parents(path)
-    return path
 
 
 def _safe(name: str) -> str:
