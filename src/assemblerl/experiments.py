@@ -23,15 +23,13 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from assemblerl.env.assembly_env import LIBRARY_ENV, _default_library
-from assemblerl.errors import AssemblerlError, UnknownFurnitureError
-from assemblerl.features.encoders import ENCODERS
+from assemblerl.env.assembly_env import LIBRARY_ENV, _default_library, check_names
+from assemblerl.errors import ArgumentError, AssemblerlError, UnknownFurnitureError
 from assemblerl.files import folder_problem
 from assemblerl.furniture.library import furniture_path
 from assemblerl.furniture.procedural import default_library_names, is_procedural_name
 from assemblerl.presets import SHORT_NAMES, resolve_name
-from assemblerl.reward import REWARDS, reward_names
-from assemblerl.reward.scoring import REGISTRATION_MODES
+from assemblerl.reward.base import reward_class
 from assemblerl.training import (
     SUMMARY_FILE,
     TrainConfig,
@@ -149,8 +147,10 @@ def make_grid(
     else:
         chosen = _names(rewards, "rewards")
     for reward in chosen:
-        if reward not in REWARDS:
-            raise GridError(f"unknown reward {reward!r}; valid: {reward_names()}")
+        try:
+            reward_class(reward)
+        except ArgumentError as exc:
+            raise GridError(str(exc)) from exc
     names = list(dict.fromkeys(chosen))
     return sorted({Cell(f, r, s) for f in furniture_list for r in names for s in seed_list})
 
@@ -226,16 +226,10 @@ def check_cells(cells: Sequence[Cell], grid_dir: str | os.PathLike[str], base: T
             raise GridError(f"not a grid cell: {cell!r}")
         config = cell.config(base)
         args = config.env_arguments()
-        if args["reward"] not in REWARDS:
-            raise GridError(f"unknown reward {args['reward']!r}; valid: {reward_names()}")
-        if args["registration"] not in REGISTRATION_MODES:
-            raise GridError(
-                f"unknown registration {args['registration']!r}; valid: {list(REGISTRATION_MODES)}"
-            )
-        if isinstance(args["encoder"], str) and args["encoder"] not in ENCODERS:
-            raise GridError(f"unknown encoder {args['encoder']!r}; valid: {sorted(ENCODERS)}")
-        if args["scatter"] not in ("fixed", "episode"):
-            raise GridError(f"scatter must be 'fixed' or 'episode', got {args['scatter']!r}")
+        try:
+            check_names(args["reward"], args["registration"], args["encoder"], args["scatter"])
+        except ArgumentError as exc:
+            raise GridError(str(exc)) from exc
         library = _default_library(args["library"])
         key = (args["furniture"], None if library is None else str(library))
         if key not in checked:

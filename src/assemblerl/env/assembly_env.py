@@ -17,7 +17,12 @@ from scipy.spatial.transform import Rotation
 from assemblerl.assembly.actions import decode, n_actions
 from assemblerl.assembly.state import AssemblyState, Outcome
 from assemblerl.errors import ArgumentError
-from assemblerl.features.encoders import DEFAULT_WEIGHTS, PartEncoder, make_encoder
+from assemblerl.features.encoders import (
+    DEFAULT_WEIGHTS,
+    PartEncoder,
+    encoder_factory,
+    make_encoder,
+)
 from assemblerl.features.parts import part_features
 from assemblerl.furniture.library import load_furniture
 from assemblerl.furniture.model import Furniture
@@ -27,7 +32,8 @@ from assemblerl.geometry.transforms import make_pose
 from assemblerl.groundtruth import GroundTruth
 from assemblerl.presets import Preset, preset_for, resolve_name
 from assemblerl.reward import StepContext, make_reward
-from assemblerl.reward.scoring import CloudScorer, Score, ScorerConfig
+from assemblerl.reward.base import reward_class
+from assemblerl.reward.scoring import CloudScorer, Score, ScorerConfig, check_registration
 
 FEATURE_DIM = 256
 LIBRARY_ENV = "ASSEMBLERL_LIBRARY"
@@ -89,6 +95,26 @@ def _encoder_kwargs(name: str, weights: str | os.PathLike[str] | None) -> dict[s
 
 def _default_library(library: str | os.PathLike[str] | None) -> str | os.PathLike[str] | None:
     return library if library is not None else os.environ.get(LIBRARY_ENV) or None
+
+
+SCATTER_MODES = ("fixed", "episode")
+"""``scatter``: initial poses drawn once (the paper's protocol) or every episode."""
+
+
+def check_scatter(scatter: str) -> None:
+    """:class:`ArgumentError` unless ``scatter`` is one of :data:`SCATTER_MODES`."""
+    if scatter not in SCATTER_MODES:
+        raise ArgumentError(f"scatter must be 'fixed' or 'episode', got {scatter!r}")
+
+
+def check_names(reward: str, registration: str, encoder: str | PartEncoder, scatter: str) -> None:
+    """The :class:`ArgumentError` an env with these names would raise when built, without
+    building it (e.g. for a grid, before anything is written)."""
+    reward_class(reward)
+    check_registration(registration)
+    if isinstance(encoder, str):
+        encoder_factory(encoder)
+    check_scatter(scatter)
 
 
 class AssemblyEnv(gym.Env):
@@ -181,8 +207,7 @@ class AssemblyEnv(gym.Env):
         if obs_layout not in ("flat", "matrix"):
             raise ArgumentError(f"obs_layout must be 'flat' or 'matrix', got {obs_layout!r}")
         self.obs_layout = obs_layout
-        if scatter not in ("fixed", "episode"):
-            raise ArgumentError(f"scatter must be 'fixed' or 'episode', got {scatter!r}")
+        check_scatter(scatter)
         if isinstance(furniture, Furniture):
             base = furniture
         else:

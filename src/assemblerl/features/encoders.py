@@ -34,6 +34,7 @@ __all__ = [
     "PartEncoder",
     "PointNet2Encoder",
     "default_weights_path",
+    "encoder_factory",
     "make_encoder",
     "normalize_cloud",
 ]
@@ -228,12 +229,16 @@ ENCODERS: dict[str, Callable[..., PartEncoder]] = {
 }
 
 
-def make_encoder(name: str, **kwargs: object) -> PartEncoder:
-    """Build a registered encoder by name, passing ``kwargs`` to its constructor."""
+def encoder_factory(name: str) -> Callable[..., PartEncoder]:
+    """The registered encoder ``name``; :class:`ArgumentError` lists the valid names."""
     try:
-        factory = ENCODERS[name]
+        return ENCODERS[name]
     except KeyError:
         raise ArgumentError(
             f"unknown part encoder {name!r}; valid: {', '.join(sorted(ENCODERS))}"
         ) from None
-    return factory(**kwargs)
+
+
+def make_encoder(name: str, **kwargs: object) -> PartEncoder:
+    """Build a registered encoder by name, passing ``kwargs`` to its constructor."""
+    return encoder_factory(name)(**kwargs)

@@ -130,6 +130,14 @@ def reward_names() -> list[str]:
     return sorted(REWARDS)
 
 
+def reward_class(name: str) -> type[Reward]:
+    """The registered reward ``name``; :class:`ArgumentError` lists the valid names."""
+    cls = REWARDS.get(name)
+    if cls is None:
+        raise ArgumentError(f"unknown reward {name!r}; valid: {reward_names()}")
+    return cls
+
+
 def make_reward(name: str, preset: Preset | None = None, **overrides: object) -> Reward:
     """Build a registered reward.
 
@@ -138,9 +146,7 @@ def make_reward(name: str, preset: Preset | None = None, **overrides: object) ->
     :param overrides: config fields to set, e.g. ``n_th=20``.
     :raises ValueError: unknown name (listing the valid ones) or unknown config field.
     """
-    cls = REWARDS.get(name)
-    if cls is None:
-        raise ArgumentError(f"unknown reward {name!r}; valid: {reward_names()}")
+    cls = reward_class(name)
     fields = {f.name for f in dataclasses.fields(cls.Config)}
     unknown = sorted(set(overrides) - fields)
     if unknown:

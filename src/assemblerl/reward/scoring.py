@@ -83,6 +83,12 @@ from assemblerl.geometry.transforms import transform_points
 REGISTRATION_MODES = ("official", "robust", "global")
 
 
+def check_registration(mode: str) -> None:
+    """:class:`ArgumentError` unless ``mode`` is one of :data:`REGISTRATION_MODES`."""
+    if mode not in REGISTRATION_MODES:
+        raise ArgumentError(f"unknown registration {mode!r}; valid: {list(REGISTRATION_MODES)}")
+
+
 @dataclass(frozen=True)
 class ScorerConfig:
     """How states are scored."""
@@ -129,10 +135,7 @@ class ScorerConfig:
     full-resolution ICP fixed point; see the module docstring for how they agree."""
 
     def __post_init__(self) -> None:
-        if self.registration not in REGISTRATION_MODES:
-            raise ArgumentError(
-                f"unknown registration {self.registration!r}; valid: {list(REGISTRATION_MODES)}"
-            )
+        check_registration(self.registration)
         if self.n_points < 10 or self.d_th <= 0.0 or self.cache_size < 0 or self.n_anchor < 1:
             raise ValueError(f"invalid scorer settings: {self}")
         if self.anchor_shift < 0.0 or self.anchor_degrees < 0.0 or self.anchor_ratio < 1.0:
