@@ -9,6 +9,7 @@ import warnings
 from pathlib import Path
 
 import matplotlib.figure
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -20,7 +21,7 @@ from assemblerl.furniture.library import LibraryFolderError, list_furniture, loa
 from assemblerl.furniture.mjcf import load_mjcf
 from assemblerl.furniture.model import Furniture, FurnitureValueError, InvalidSeedError
 from assemblerl.furniture.procedural import generate
-from conftest import PAPER, needs_shared
+from conftest import IKEA, PAPER, needs_shared
 
 runner = CliRunner()
 NAME = "proc_table_s0"  # top + leg1..leg4
@@ -207,6 +208,99 @@ def test_zero_size_primitive_is_rejected(library):
     xml = _edit(library, geom, '<geom type="box" size="0 0 0"/>')
     with pytest.raises(FurnitureFormatError, match="<body name='leg1'> geometry has zero"):
         load_mjcf(xml)
+
+
+# --- 5b. site names, compiler angle, mirrored meshes -------------------------------------
+
+SITE = "table-leg,0,90,180,270,conn_site1"
+
+
+@pytest.mark.parametrize(
+    ("name", "needle"),
+    [
+        ("conn_site1", "has no group pair"),  # the review's case: no group at all
+        ("table,0,90,conn_site1", "has no group pair"),
+        ("-leg,0,conn_site1", "not two non-empty groups"),
+        ("table-,0,conn_site1", "not two non-empty groups"),
+        ("table-leg-top,0,conn_site1", "not two non-empty groups"),
+        ("table-leg,0,ninety,conn_site1", "angle 'ninety' is not a number"),
+        ("table-leg,0,90,conn_site1,x", "last field 'x' is not the conn_site label"),
+    ],
+)
+def test_malformed_site_name_names_file_site_and_body(library, name, needle):
+    xml = _edit(library, f'name="{SITE}"', f'name="{name}"')
+    with pytest.raises(FurnitureFormatError) as info:
+        load_mjcf(xml)
+    message = str(info.value)
+    assert info.value.path == str(xml)
+    assert needle in message and f"<site name={name!r}> of body 'top'" in message, message
+    assert "conn_site<N>" in message  # says what the convention is
+    _fails(["library", "show", NAME, "--library", str(library), "--no-count"], needle)
+
+
+def test_site_names_without_angles_and_other_sites_still_load(library):
+    xml = _edit(library, f'name="{SITE}"', 'name="table-leg,conn_site1"')
+    text = xml.read_text().replace('<body name="top"', '<body name="top"', 1)
+    start = text.index("<site ")
+    text = text[:start] + '<site name="top_corner_site" pos="0 0 0" />' + text[start:]
+    xml.write_text(text)  # a non-connection site (no conn_site) is ignored, as before
+    top = load_mjcf(xml).parts[0]
+    assert top.sites[0].name == "table-leg,conn_site1"
+    assert top.sites[0].group == "table-leg" and top.sites[0].angles == ()
+
+
+@needs_shared
+def test_shipped_site_names_all_follow_the_convention():
+    """Every furniture of ../shared loads (the check rejects none of their 779 sites)."""
+    for folder, k in ((PAPER, 6), (IKEA, 10)):
+        for xml in sorted(folder.glob("*.xml")):
+            assert load_mjcf(xml, sites_per_part=k).n_parts >= 2
+
+
+@pytest.mark.parametrize("angle", ["bogus", "degrees", "Radian"])
+def test_unknown_compiler_angle_is_an_error(library, angle):
+    xml = _edit(
+        library,
+        '<mujoco model="proc_table_s0">',
+        f'<mujoco model="proc_table_s0"><compiler angle="{angle}"/>',
+    )
+    with pytest.raises(FurnitureFormatError, match=f"<compiler angle='{angle}'>") as info:
+        load_mjcf(xml)
+    assert info.value.path == str(xml) and "'degree' or 'radian'" in str(info.value)
+
+
+def test_radian_compiler_angle_reads_euler_in_radians(library):
+    tag = _body_tag(library, "top")
+    start = tag.index(' quat="')
+    quat = tag[start : tag.index('"', start + 7) + 1]
+    deg = load_mjcf(_edit(library, tag, tag.replace(quat, ' euler="0 0 90"'))).parts[0]
+    xml = _edit(
+        library,
+        '<mujoco model="proc_table_s0">',
+        '<mujoco model="proc_table_s0"><compiler angle="radian"/>',
+    )
+    text = xml.read_text().replace('euler="0 0 90"', f'euler="0 0 {np.pi / 2!r}"')
+    xml.write_text(text)
+    rad = load_mjcf(xml).parts[0]
+    np.testing.assert_allclose(rad.target_pose, deg.target_pose, atol=1e-12)
+    assert abs(deg.target_pose[0, 1] + 1.0) < 1e-12  # 90 degrees about z
+
+
+@pytest.mark.parametrize("scale", ["-1 1 1", "1 -1 -1", "-1 -1 -1"])
+def test_negative_mesh_scale_mirrors_and_keeps_normals_outwards(library, scale):
+    plain = load_mjcf(library / f"{NAME}.xml").parts[1].mesh
+    xml = _edit(
+        library,
+        f'name="leg1" file="{NAME}/leg1.stl" scale="1 1 1"',
+        f'name="leg1" file="{NAME}/leg1.stl" scale="{scale}"',
+    )
+    mirrored = load_mjcf(xml).parts[1].mesh
+    factors = np.array([float(v) for v in scale.split()])
+    np.testing.assert_allclose(mirrored.vertices, plain.vertices * factors)
+    # outward normals: the enclosed volume stays positive and equal to the original's
+    assert plain.volume > 0
+    assert mirrored.volume == pytest.approx(plain.volume, rel=1e-9)
+    assert mirrored.area == pytest.approx(plain.area, rel=1e-9)
 
 
 # --- 6. and 7. output paths --------------------------------------------------------------

@@ -2,15 +2,22 @@
 
 What is read (MuJoCo semantics, nothing special-cased for the shipped files):
 
-- ``<compiler meshdir=... angle=...>`` (``angle`` defaults to degrees, as in MuJoCo);
+- ``<compiler meshdir=... angle=...>`` (``angle`` is ``degree``, the default, or
+  ``radian``, as in MuJoCo; any other value is an error);
 - ``<asset><mesh name file scale>``: ``scale`` (1 or 3 numbers) converts STL units to metres;
-  a mesh without ``name`` is named after its file, as MuJoCo does;
+  a mesh without ``name`` is named after its file, as MuJoCo does. A negative scale mirrors
+  the mesh along that axis, as in MuJoCo; an odd number of negative scales also reverses
+  the triangles' winding, so their normals still point outwards;
 - every ``<body>`` (nested bodies compose their parent's pose) is a part; its ``pos``/``quat``
   (``w x y z``; ``euler`` and ``axisangle`` also accepted) is the part's target pose;
 - a body's geometry is the union of its ``mesh`` geoms placed by the geom's pose; a body
   with no mesh geom falls back to its visible primitive geoms (box, sphere, cylinder, capsule);
 - a body's connection sites are its ``<site>`` children whose name contains ``conn_site``,
-  in document order; a name whose last field contains ``fake`` marks a distractor.
+  in document order, named ``<group>-<group>,<angles...>,conn_site<N>`` (the IKEA
+  convention; the angles, in degrees, may be absent); a name whose last field contains
+  ``fake`` marks a distractor. A name that does not follow the convention is an error: the
+  group pair is the label ground truth reads, so a site read with a wrong group would
+  silently change which connections count as correct.
 
 Parts with fewer sites than ``sites_per_part`` get deterministic distractor sites on their
 surface (marked fake). A part with more *real* sites than ``sites_per_part`` is an error.
@@ -158,6 +165,8 @@ class _MeshAssets:
                 )
             mesh = loaded.copy()
             mesh.vertices = np.asarray(mesh.vertices) * scale
+            if np.prod(np.sign(scale)) < 0:  # mirrored: keep the normals pointing outwards
+                mesh.invert()
             if not mesh.area > 0.0:
                 raise FurnitureFormatError(
                     self.path,
@@ -248,11 +257,42 @@ def distractor_sites(
         chosen.append(candidates[idx])
         dist = np.minimum(dist, np.linalg.norm(candidates - candidates[idx], axis=1))
     rot = real[0].pose[:3, :3] if real else np.eye(3)
-    group = real[0].group if real else f"{part_name}-any"
+    # a dash-free stand-in group, so an exported file reads back (see _check_site_name)
+    group = real[0].group if real else f"{part_name.replace('-', '_')}-any"
     return [
         Site(f"{group},conn_site_fake_gen{k + 1}", make_pose(p, rot), group, (), True)
         for k, p in enumerate(chosen[:count])
     ]
+
+
+SITE_NAME_FORM = "'<group>-<group>,<angles...>,conn_site<N>'"
+
+
+def _check_site_name(path: Path, body: ET.Element, name: str) -> None:
+    """Raise unless ``name`` follows the IKEA site convention (see the module docstring)."""
+    fields = [f.strip() for f in name.split(",")]
+    where = f"<site name={name!r}> of body {body.get('name')!r}"
+    head, dash, tail = fields[0].partition("-")
+    if len(fields) < 2 or not (head and dash and tail) or "-" in tail:
+        problem = (
+            "has no group pair"
+            if len(fields) < 2 or not dash
+            else f"has group pair {fields[0]!r}, not two non-empty groups joined by one '-'"
+        )
+        raise FurnitureFormatError(path, f"{where} {problem}; site names read {SITE_NAME_FORM}")
+    if "conn_site" not in fields[-1]:
+        raise FurnitureFormatError(
+            path,
+            f"{where}: its last field {fields[-1]!r} is not the conn_site label; "
+            f"site names read {SITE_NAME_FORM}",
+        )
+    for field in fields[1:-1]:
+        try:
+            float(field)
+        except ValueError:
+            raise FurnitureFormatError(
+                path, f"{where}: angle {field!r} is not a number; site names read {SITE_NAME_FORM}"
+            ) from None
 
 
 def _body_sites(path: Path, body: ET.Element, degrees: bool) -> tuple[list[Site], list[Site]]:
@@ -261,6 +301,7 @@ def _body_sites(path: Path, body: ET.Element, degrees: bool) -> tuple[list[Site]
         name = site.get("name") or ""
         if "conn_site" not in name:
             continue
+        _check_site_name(path, body, name)
         _, _, is_fake = parse_site_name(name)
         (fake if is_fake else real).append(Site.from_name(name, _local_pose(path, site, degrees)))
     return real, fake
@@ -286,7 +327,12 @@ def load_mjcf(
         raise FurnitureValueError(f"{path}: sites_per_part={sites_per_part}, needs at least 1")
     root = _parse(path)
     compiler = root.find("compiler")
-    degrees = (compiler.get("angle", "degree") if compiler is not None else "degree") != "radian"
+    angle = compiler.get("angle", "degree") if compiler is not None else "degree"
+    if angle not in ("degree", "radian"):
+        raise FurnitureFormatError(
+            path, f"<compiler angle={angle!r}>: MuJoCo reads 'degree' or 'radian'"
+        )
+    degrees = angle == "degree"
     assets = _MeshAssets(path, root)
     name = root.get("model") or path.stem
     parts: list[Part] = []
