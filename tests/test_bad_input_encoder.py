@@ -31,6 +31,7 @@ from assemblerl.features.pretrain import (
     record_path,
 )
 from assemblerl.features.shapes import SHAPE_CLASSES
+from assemblerl.files import shared_mode
 
 runner = CliRunner()
 QUICK = ["--epochs", "1", "--n-train", "8", "--n-val", "8", "--n-points", "48"]
@@ -152,8 +153,8 @@ def test_pretrain_writes_both_files_without_leaving_temp_files(tmp_path, fake_tr
     assert load_encoder_weights(out).num_classes == len(SHAPE_CLASSES)
     record = json.loads(record_path(out).read_text())
     assert record["bytes"] == out.stat().st_size
-    assert out.stat().st_mode & 0o777 == 0o644
-    assert record_path(out).stat().st_mode & 0o777 == 0o644
+    assert out.stat().st_mode & 0o777 == shared_mode()  # not mkstemp's 0600
+    assert record_path(out).stat().st_mode & 0o777 == shared_mode()
 
 
 def test_failed_write_leaves_old_outputs_and_no_temp_files(tmp_path, fake_training, monkeypatch):

@@ -252,7 +252,7 @@ def test_training_step_runs():
 
 def test_save_load_roundtrip_identical(trained_like_model, tmp_path):
     path = save_encoder_weights(trained_like_model, tmp_path / "sub" / "pn2.pt")
-    assert path.is_file() and not list(path.parent.glob("*.tmp"))
+    assert path.is_file() and not list(path.parent.glob(".*"))
     loaded = load_encoder_weights(path)
     assert loaded.num_classes == 7 and not loaded.training
     pos, batch = clouds_batch()

@@ -132,7 +132,7 @@ def test_tiny_pretrain_writes_loadable_weights(tiny_run):
     assert record["val_accuracy"] == result.val_accuracy and len(record["history"]) == 1
     assert record["val_accuracy_at_eval_points"] == result.eval_points_accuracy
     assert 0.0 <= result.eval_points_accuracy <= 1.0
-    assert not list(result.weights.parent.glob(".*.tmp"))  # atomic writes left no temp file
+    assert not list(result.weights.parent.glob(".*"))  # atomic writes left no temp file
 
     # PointNet2Encoder(weights=path) gives the in-memory model's 256-d features
     parts = [p.mesh.sample(200, seed=0) for p in from_name("proc_chair_s0").parts[:3]]

@@ -54,7 +54,7 @@ def test_run_directory_has_every_file(run_dir):
     assert config.steps == 96 and config.masked
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["timesteps"] == 96 and summary["n_parts"] == 4
-    assert not list(run_dir.glob("**/.*.tmp*"))  # nothing half-written left behind
+    assert not list(run_dir.glob("**/.*"))  # nothing half-written left behind
 
 
 @pytest.mark.slow

@@ -1,11 +1,12 @@
 """Writing results safely: atomic files, output folders checked before any work.
 
-Every file the package writes goes through :func:`atomic_path` (a temporary file in the
-target's folder, then ``os.replace``), so a reader never sees half a file and a failure
-leaves the old one. :func:`folder_problem` says, before any work is done, why a folder
-cannot take outputs; :func:`folders_to_make` and :func:`remove_folders` undo the folders
-a failed write made. (The standard library has the pieces but not this combination;
-they are small enough not to warrant another dependency.)
+Every file the package writes goes through :func:`atomic_path` or, for files that belong
+together, :func:`atomic_paths` (a temporary file in the target's folder, then
+``os.replace``), so a reader never sees half a file and a failure leaves the old one.
+:func:`folder_problem` says, before any work is done, why a folder cannot take outputs;
+:func:`folders_to_make` and :func:`remove_folders` undo the folders a failed write made.
+(The standard library has the pieces but not this combination; they are small enough
+not to warrant another dependency.)
 """
 
 from __future__ import annotations
@@ -28,21 +29,42 @@ def shared_mode(mode: int = 0o666) -> int:
 
 
 @contextmanager
-def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
-    """A temporary path next to ``path`` (same suffix, so writers that pick the format
-    from it still do); once the block has written it, it replaces ``path``. On an error
-    the temporary file is removed and ``path`` is left as it was."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    os.close(fd)
-    tmp = Path(name)
+def atomic_paths(*paths: str | os.PathLike[str]) -> Iterator[list[Path]]:
+    """Temporary paths, one next to each of ``paths`` (same suffix, so writers that pick
+    the format from it still do). Once the block has written them all, each is flushed
+    to disk, given the permissions the umask gives new files (``mkstemp`` makes 0600) and
+    moved onto its target with ``os.replace``, in order: a set of files that belong
+    together (weights and their record, a report's tables) is written before any of
+    them replaces the old ones. On an error every temporary file is removed and the
+    targets are left as they were."""
+    targets = [Path(p) for p in paths]
+    temps: list[Path] = []
     try:
-        yield tmp
-        os.chmod(tmp, shared_mode())
-        os.replace(tmp, path)
+        for path in targets:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, name = tempfile.mkstemp(
+                dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix
+            )
+            os.close(fd)
+            temps.append(Path(name))
+        yield temps
+        for tmp in temps:
+            with tmp.open("rb") as fh:
+                os.fsync(fh.fileno())
+            os.chmod(tmp, shared_mode())
+        for tmp, path in zip(temps, targets, strict=True):
+            os.replace(tmp, path)
     finally:
-        tmp.unlink(missing_ok=True)
+        for tmp in temps:
+            tmp.unlink(missing_ok=True)
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """:func:`atomic_paths` of one file: a temporary path next to ``path`` that replaces
+    it once the block has written it; on an error ``path`` is left as it was."""
+    with atomic_paths(path) as (tmp,):
+        yield tmp
 
 
 class OutputPathError(AssemblerlError, ValueError):

@@ -5,8 +5,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
-import tempfile
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +15,7 @@ import numpy as np
 from assemblerl.complexity import n_sequences
 from assemblerl.errors import AssemblerlError
 from assemblerl.experiments import TABLE_REWARDS
-from assemblerl.files import folder_problem, folders_to_make, remove_folders, shared_mode
+from assemblerl.files import atomic_paths, folder_problem, folders_to_make, remove_folders
 from assemblerl.presets import SHORT_NAMES
 from assemblerl.training import (
     CONFIG_FILE,
@@ -414,20 +412,11 @@ def _write_all(folder: Path, files: dict[str, bytes]) -> None:
     Folders made here are removed again on an error."""
     _check_out_dir(folder, tuple(files))
     made = folders_to_make(folder)
-    staged: dict[Path, Path] = {}
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        for name, data in files.items():
-            fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=".tmp")
-            staged[folder / name] = Path(tmp)
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(data)
-            os.chmod(tmp, shared_mode())
-        for target, tmp in staged.items():
-            os.replace(tmp, target)
+        with atomic_paths(*(folder / name for name in files)) as temps:
+            for tmp, data in zip(temps, files.values(), strict=True):
+                tmp.write_bytes(data)
     except BaseException as exc:
-        for tmp in staged.values():
-            tmp.unlink(missing_ok=True)
         remove_folders(made)
         if isinstance(exc, OSError):
             raise ReportError(f"{folder}: cannot write the report: {exc}") from exc

@@ -40,7 +40,6 @@ from __future__ import annotations
 import itertools
 import os
 import re
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -52,6 +51,7 @@ from torch_geometric.utils import scatter
 
 from assemblerl.errors import AssemblerlError
 from assemblerl.features.ops import fps, radius
+from assemblerl.files import atomic_path
 
 __all__ = [
     "EncoderWeightsError",
@@ -390,17 +390,9 @@ def load_encoder_weights(path: str | os.PathLike[str], num_classes: int | None =
 
 
 def save_encoder_weights(model: nn.Module, path: str | os.PathLike[str]) -> Path:
-    """Write ``model.state_dict()`` to ``path`` atomically (temp file + ``os.replace``)."""
+    """Write ``model.state_dict()`` to ``path`` atomically
+    (:func:`~assemblerl.files.atomic_path`)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(model.state_dict(), fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp:
+        torch.save(model.state_dict(), tmp)
     return path

@@ -17,7 +17,6 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,7 +37,7 @@ from assemblerl.features.shapes import (
     check_classes,
     make_dataset,
 )
-from assemblerl.files import blocking_parent
+from assemblerl.files import atomic_paths, blocking_parent
 
 __all__ = [
     "EpochStats",
@@ -335,13 +334,6 @@ def _fit(config: PretrainConfig, progress: bool) -> tuple[PointNet2, list[EpochS
     return model.eval(), history
 
 
-def _temp_next_to(path: Path) -> Path:
-    """A new empty temp file in ``path``'s folder (so that ``os.replace`` is atomic)."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    return Path(tmp)
-
-
 def record_path(weights: str | os.PathLike[str]) -> Path:
     """The JSON record written next to a weights file (same name, ``.json``)."""
     return Path(weights).with_suffix(".json")
@@ -477,8 +469,8 @@ def pretrain(
 
     ``out`` is checked first (:func:`check_output_path`), so that a path that cannot be
     written fails before the training. Both files are written to temp files in their
-    folder first, then moved into place (``os.replace``); on failure the temp files are
-    removed.
+    folder first, then moved into place (``os.replace``), with the permissions the umask
+    gives new files; on failure the temp files are removed.
 
     :param command: the command line that produced the run, for the record.
     :param progress: show a tqdm bar per epoch (loss, train and val accuracy).
@@ -505,23 +497,12 @@ def pretrain(
 
 def _write_outputs(config: PretrainConfig, result: PretrainResult, command: str | None) -> None:
     """Write the weights and the record to temp files next to them, then move both into
-    place (``os.replace``). On any failure the temp files are removed; a failure before
-    the moves (e.g. a full disk) leaves the existing files as they were."""
+    place (:func:`~assemblerl.files.atomic_paths`). On any failure the temp files are
+    removed; a failure before the moves (e.g. a full disk) leaves the existing files as
+    they were."""
     check_output_path(result.weights)  # again: the paths may have changed while training
-    result.weights.parent.mkdir(parents=True, exist_ok=True)
-    temps: list[Path] = []
-    try:
-        temps.append(_temp_next_to(result.weights))
-        save_encoder_weights(result.model, temps[0])  # itself atomic, onto the temp file
-        temps.append(_temp_next_to(result.record))
-        with temps[1].open("w", encoding="utf-8") as fh:
-            json.dump(_record(config, result, command, temps[0].stat().st_size), fh, indent=2)
+    with atomic_paths(result.weights, result.record) as (weights, record):
+        save_encoder_weights(result.model, weights)  # itself atomic, onto the temp file
+        with record.open("w", encoding="utf-8") as fh:
+            json.dump(_record(config, result, command, weights.stat().st_size), fh, indent=2)
             fh.write("\n")
-        for tmp in temps:
-            os.chmod(tmp, 0o644)  # mkstemp creates 0600; weights are meant to be shared
-        os.replace(temps[0], result.weights)
-        os.replace(temps[1], result.record)
-    except BaseException:
-        for tmp in temps:
-            tmp.unlink(missing_ok=True)
-        raise
