@@ -35,8 +35,8 @@ def atomic_paths(*paths: str | os.PathLike[str]) -> Iterator[list[Path]]:
     to disk, given the permissions the umask gives new files (``mkstemp`` makes 0600) and
     moved onto its target with ``os.replace``, in order: a set of files that belong
     together (weights and their record, a report's tables) is written before any of
-    them replaces the old ones. On an error every temporary file is removed and the
-    targets are left as they were."""
+    them replaces the old ones. On an error every temporary file is removed; an error
+    before the moves (in the block, or a full disk) leaves every target as it was."""
     targets = [Path(p) for p in paths]
     temps: list[Path] = []
     try:
