@@ -21,7 +21,7 @@ from assemblerl.furniture.library import LibraryFolderError, list_furniture, loa
 from assemblerl.furniture.mjcf import load_mjcf
 from assemblerl.furniture.model import Furniture, FurnitureValueError, InvalidSeedError
 from assemblerl.furniture.procedural import generate
-from conftest import IKEA, PAPER, needs_shared
+from conftest import PAPER, needs_shared
 
 runner = CliRunner()
 NAME = "proc_table_s0"  # top + leg1..leg4
@@ -249,12 +249,7 @@ def test_site_names_without_angles_and_other_sites_still_load(library):
     assert top.sites[0].group == "table-leg" and top.sites[0].angles == ()
 
 
-@needs_shared
-def test_shipped_site_names_all_follow_the_convention():
-    """Every furniture of ../shared loads (the check rejects none of their 779 sites)."""
-    for folder, k in ((PAPER, 6), (IKEA, 10)):
-        for xml in sorted(folder.glob("*.xml")):
-            assert load_mjcf(xml, sites_per_part=k).n_parts >= 2
+# The shipped files all pass the check: test_furniture loads every one of them.
 
 
 @pytest.mark.parametrize("angle", ["bogus", "degrees", "Radian"])
