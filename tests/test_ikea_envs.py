@@ -31,4 +31,3 @@ def test_ikea_furniture_runs_as_an_environment(name):
         assert info["correct"] in (True, False)
         if terminated or truncated:
             break
-

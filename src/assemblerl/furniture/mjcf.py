@@ -265,45 +265,20 @@ def distractor_sites(
     ]
 
 
-SITE_NAME_FORM = "'<group>-<group>,<angles...>,conn_site<N>'"
-
-
-def _check_site_name(path: Path, body: ET.Element, name: str) -> None:
-    """Raise unless ``name`` follows the IKEA site convention (see the module docstring)."""
-    fields = [f.strip() for f in name.split(",")]
-    where = f"<site name={name!r}> of body {body.get('name')!r}"
-    head, dash, tail = fields[0].partition("-")
-    if len(fields) < 2 or not (head and dash and tail) or "-" in tail:
-        problem = (
-            "has no group pair"
-            if len(fields) < 2 or not dash
-            else f"has group pair {fields[0]!r}, not two non-empty groups joined by one '-'"
-        )
-        raise FurnitureFormatError(path, f"{where} {problem}; site names read {SITE_NAME_FORM}")
-    if "conn_site" not in fields[-1]:
-        raise FurnitureFormatError(
-            path,
-            f"{where}: its last field {fields[-1]!r} is not the conn_site label; "
-            f"site names read {SITE_NAME_FORM}",
-        )
-    for field in fields[1:-1]:
-        try:
-            float(field)
-        except ValueError:
-            raise FurnitureFormatError(
-                path, f"{where}: angle {field!r} is not a number; site names read {SITE_NAME_FORM}"
-            ) from None
-
-
 def _body_sites(path: Path, body: ET.Element, degrees: bool) -> tuple[list[Site], list[Site]]:
     real, fake = [], []
     for site in body.findall("site"):
         name = site.get("name") or ""
         if "conn_site" not in name:
             continue
-        _check_site_name(path, body, name)
-        _, _, is_fake = parse_site_name(name)
-        (fake if is_fake else real).append(Site.from_name(name, _local_pose(path, site, degrees)))
+        pose = _local_pose(path, site, degrees)
+        try:
+            group, angles, is_fake = parse_site_name(name)
+        except FurnitureValueError as exc:
+            raise FurnitureFormatError(
+                path, f"<site name={name!r}> of body {body.get('name')!r}: {exc}"
+            ) from None
+        (fake if is_fake else real).append(Site(name, pose, group, angles, is_fake))
     return real, fake
 
 

@@ -57,20 +57,42 @@ def _frozen(array: np.ndarray, shape: tuple[int, ...], what: str) -> np.ndarray:
     return out
 
 
+SITE_NAME_FORM = "'<group>-<group>,<angles...>,conn_site<N>'"
+"""The IKEA convention for connection-site names (the angles, in degrees, may be absent)."""
+
+
 def parse_site_name(name: str) -> tuple[str, tuple[float, ...], bool]:
     """Split an IKEA site name into its group pair, allowed angles and fake flag.
 
     ``"table-leg,0,90,180,270,conn_site1"`` gives ``("table-leg", (0, 90, 180, 270), False)``;
     a name whose last field contains ``fake`` is a distractor.
+
+    :raises FurnitureValueError: for a name that does not follow :data:`SITE_NAME_FORM`
+        (no group pair, an empty group or more than one ``-``, a last field without
+        ``conn_site``, an angle that is not a number): the group pair is what the label
+        ground truth reads, so a name read any other way would change it silently.
     """
     fields = [f.strip() for f in name.split(",")]
     group = fields[0]
+    head, dash, tail = group.partition("-")
+    if len(fields) < 2 or not dash:
+        problem = "has no group pair"
+    elif not (head and tail) or "-" in tail:
+        problem = f"has group pair {group!r}, not two non-empty groups joined by one '-'"
+    elif "conn_site" not in fields[-1]:
+        problem = f"its last field {fields[-1]!r} is not the conn_site label"
+    else:
+        problem = ""
+    if problem:
+        raise FurnitureValueError(f"{problem}; site names read {SITE_NAME_FORM}")
     angles: list[float] = []
     for f in fields[1:-1]:
         try:
             angles.append(float(f))
         except ValueError:
-            continue
+            raise FurnitureValueError(
+                f"its angle {f!r} is not a number; site names read {SITE_NAME_FORM}"
+            ) from None
     return group, tuple(angles), "fake" in fields[-1]
 
 
