@@ -12,13 +12,12 @@ from assemblerl.experiments import (
     Cell,
     GridError,
     _one_thread_per_worker,
-    is_finished,
     make_grid,
     parse_tables,
     run_grid,
 )
 from assemblerl.report import write_report
-from assemblerl.training import TrainConfig, read_metrics
+from assemblerl.training import TrainConfig, read_metrics, run_finished
 
 BASE = TrainConfig(
     furniture="proc_stool_s1",
@@ -159,6 +158,6 @@ def test_run_grid_refuses_folders_in_the_way(tmp_path):
 def test_a_corrupt_summary_is_not_finished(tmp_path, summary):
     (tmp_path / "final_model.zip").write_bytes(b"zip")
     (tmp_path / "summary.json").write_bytes(summary)
-    assert not is_finished(tmp_path, 64)
+    assert not run_finished(tmp_path, 64)
     (tmp_path / "summary.json").write_text(json.dumps({"timesteps": 64}))
-    assert is_finished(tmp_path, 64)
+    assert run_finished(tmp_path, 64)

@@ -122,7 +122,7 @@ def pretrain_command(
     except AssemblerlError as exc:
         _fail(exc)
     except OSError as exc:  # e.g. a full disk while writing the outputs
-        _fail(Exception(f"{out}: cannot write the weights or their record ({exc})"))
+        _fail(f"{out}: cannot write the weights or their record ({exc})")
     extra = ""
     if result.eval_points_accuracy is not None:
         extra = f", val@{config.eval_points} {result.eval_points_accuracy:.3f}"

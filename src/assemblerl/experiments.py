@@ -159,18 +159,11 @@ def cell_dir(grid_dir: Path, cell: Cell, base: TrainConfig) -> Path:
     return Path(grid_dir) / cell.config(base).run_name()
 
 
-def is_finished(run_dir: Path, steps: int) -> bool:
-    """The run wrote its final model and its summary counts at least ``steps`` steps
-    (or stopped early because it solved the furniture); an unreadable or malformed
-    summary is not finished (the cell is trained again: it resumes)."""
-    return run_finished(run_dir, steps)
-
-
 def run_cell(cell: Cell, grid_dir: str, base: dict[str, Any]) -> CellResult:
     """Train one cell unless it already finished (top-level: picklable for workers)."""
     config = cell.config(TrainConfig(**base))
     run_dir = cell_dir(Path(grid_dir), cell, TrainConfig(**base))
-    skipped = is_finished(run_dir, config.steps)
+    skipped = run_finished(run_dir, config.steps)
     if not skipped:
         train(config, run_dir=run_dir, progress_bar=False)
     summary = json.loads((run_dir / SUMMARY_FILE).read_text())
@@ -239,20 +232,12 @@ def check_cells(cells: Sequence[Cell], grid_dir: str | os.PathLike[str], base: T
         if run_dir in owners:
             raise GridError(f"cells {owners[run_dir]} and {cell} share the run directory {run_dir}")
         owners[run_dir] = cell
-    _check_folder(Path(grid_dir), "grid directory")
-    grid_file = Path(grid_dir) / GRID_FILE
-    if grid_file.exists() and not grid_file.is_file():
-        raise GridError(f"{grid_file}: exists and is not a file")
+    problem = folder_problem(Path(grid_dir), (GRID_FILE,))
+    if problem:
+        raise GridError(f"{problem} (the grid directory)")
     for run_dir in owners:
         if run_dir.exists() and not run_dir.is_dir():
             raise GridError(f"{run_dir}: a cell's run directory exists and is not a folder")
-
-
-def _check_folder(folder: Path, what: str) -> None:
-    """``folder`` is a folder or can be made one (its nearest existing ancestor is)."""
-    problem = folder_problem(folder)
-    if problem:
-        raise GridError(f"{problem} (the {what})")
 
 
 def run_grid(

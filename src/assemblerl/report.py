@@ -19,7 +19,6 @@ from assemblerl.files import atomic_paths, folder_problem, folders_to_make, remo
 from assemblerl.presets import SHORT_NAMES
 from assemblerl.training import (
     CONFIG_FILE,
-    METRICS_FILE,
     SUMMARY_FILE,
     RunDirectoryError,
     atomic_write_text,
@@ -54,8 +53,6 @@ PAPER_TABLE3 = {"bl1": (10, 35), "bl2": (2, 8), "assemblerl": (9, 34)}
 _XML_TO_SHORT = {xml: short for short, xml in SHORT_NAMES.items()}
 REPORT_FILES = ("results.csv", "curves.png", "rewards.png", "report.md")
 """What :func:`write_report` writes (all of them or, on an error, none)."""
-CURVE_COLUMNS = ("timesteps", "sr_con")
-"""The ``metrics.csv`` columns the learning curves need."""
 
 
 class ReportError(AssemblerlError, ValueError):
@@ -177,24 +174,6 @@ def collect(grid_dir: str | Path) -> list[RunRecord]:
     :raises RunDirectoryError: naming a run's missing or corrupt ``config.json`` or
         ``summary.json``, or the key in it that is missing or of the wrong type."""
     return [_record(path.parent) for path in sorted(Path(grid_dir).glob(f"*/{SUMMARY_FILE}"))]
-
-
-def read_curve(run_dir: str | Path) -> list[dict[str, float]]:
-    """The rows of a run's ``metrics.csv`` (empty if it has none yet), checked for the
-    columns of the learning curves; :class:`RunDirectoryError` names a corrupt file."""
-    path = Path(run_dir) / METRICS_FILE
-    try:
-        rows = read_metrics(Path(run_dir))
-    except RunDirectoryError:
-        raise
-    except (OSError, ValueError, TypeError, csv.Error) as exc:
-        # ValueError: a value that is not a number (or not UTF-8); TypeError: a short row
-        raise RunDirectoryError(f"{path}: cannot read the run's metrics: {exc}") from exc
-    for number, row in enumerate(rows, start=1):
-        missing = [key for key in CURVE_COLUMNS if key not in row]
-        if missing:
-            raise RunDirectoryError(f"{path}: row {number} has no {', '.join(missing)} column")
-    return rows
 
 
 def _by(records, *keys):
@@ -340,7 +319,9 @@ def _curves_figure(records: list[RunRecord], curves: dict[Path, list[dict[str, f
 
 
 def _read_curves(records: list[RunRecord]) -> dict[Path, list[dict[str, float]]]:
-    return {r.run_dir: read_curve(r.run_dir) for r in records}
+    """Every run's ``metrics.csv`` rows (:func:`~assemblerl.training.read_metrics` names a
+    corrupt file and checks every column the curves use)."""
+    return {r.run_dir: read_metrics(r.run_dir) for r in records}
 
 
 def plot_curves(
@@ -349,7 +330,8 @@ def plot_curves(
     curves: dict[Path, list[dict[str, float]]] | None = None,
 ) -> Path:
     """Per furniture: deterministic SR_con vs steps, one line per reward (mean of seeds).
-    ``curves``: the runs' metrics by run directory (default: read with :func:`read_curve`)."""
+    ``curves``: the runs' metrics by run directory (default: read with
+    :func:`~assemblerl.training.read_metrics`)."""
     curves = _read_curves(records) if curves is None else curves
     return _save(_png(_curves_figure(records, curves)), out)
 

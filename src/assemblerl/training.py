@@ -479,8 +479,8 @@ def run_finished(run_dir: Path, steps: int) -> bool:
     if not (Path(run_dir) / FINAL_MODEL).is_file() or not summary.is_file():
         return False
     try:
-        data = json.loads(summary.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        data = read_json(summary, "the run's summary")
+    except RunDirectoryError:
         return False
     if not isinstance(data, dict):
         return False
