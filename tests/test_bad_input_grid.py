@@ -226,6 +226,11 @@ BENCH_CASES = [
     (["--furniture", "nosuch"], ["unknown furniture 'nosuch'"]),
     (["--furniture", "lack"], ["'lack'", "--library"]),
     (["--registration", "bogus"], ["unknown registration 'bogus'"]),
+    (["--reward", "bogus"], ["unknown reward 'bogus'"]),
+    (
+        ["--reward", "assemblerl", "--reward", "no_such_rewards:x"],
+        ["no_such_rewards", "PYTHONPATH"],
+    ),
     (["--encoder", "bogus"], ["bogus"]),
     (["--backend", "slurm"], ["unknown backend 'slurm'"]),
     (["--address", "1.2.3.4:6379"], ["ray backend"]),

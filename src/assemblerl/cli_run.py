@@ -28,7 +28,9 @@ def train_command(
     furniture: Annotated[
         str, typer.Argument(help="Furniture name (short paper names need --library).")
     ] = DEFAULT_FURNITURE,
-    reward: Annotated[str, typer.Option(help="Reward name.")] = "assemblerl",
+    reward: Annotated[
+        str, typer.Option(help="Reward name, or MODULE:NAME for one of your own.")
+    ] = "assemblerl",
     steps: Annotated[int, typer.Option(help="Environment steps.")] = 4000,
     seed: Annotated[int, typer.Option(help="Seed of poses, policy and sampling.")] = 0,
     masked: Annotated[bool, typer.Option(help="MaskablePPO with action masks.")] = False,
@@ -185,6 +187,13 @@ def benchmark_command(
         Optional[list[str]],  # noqa: UP045
         typer.Option(help="Furniture (repeat the option); default the paper's 11."),
     ] = None,
+    reward: Annotated[
+        Optional[list[str]],  # noqa: UP045
+        typer.Option(
+            help="Rewards in place of the table's (repeat the option; MODULE:NAME for "
+            "one of your own)."
+        ),
+    ] = None,
     out: Annotated[Path, typer.Option(help="Grid directory.")] = Path("grid"),
     backend: Annotated[str, typer.Option(help="local or ray.")] = "local",
     address: Annotated[OptionalStr, typer.Option(help="Ray cluster address.")] = None,
@@ -210,7 +219,8 @@ def benchmark_command(
     from assemblerl.training import TrainConfig
 
     try:
-        cells = make_grid(parse_tables(table), seeds, furniture or list(PAPER_FURNITURE))
+        chosen = furniture or list(PAPER_FURNITURE)
+        cells = make_grid(parse_tables(table), seeds, chosen, rewards=reward or None)
         base = TrainConfig(
             library=None if library is None else str(library),
             steps=steps,

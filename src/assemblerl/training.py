@@ -49,6 +49,7 @@ from assemblerl.evaluation import EpisodeResult, run_episode
 from assemblerl.files import atomic_path
 from assemblerl.furniture.procedural import DEFAULT_FURNITURE
 from assemblerl.policy import policy_kwargs
+from assemblerl.reward.base import reward_basename
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
@@ -206,8 +207,10 @@ class TrainConfig:
         }
 
     def run_name(self) -> str:
-        """``{furniture}__{reward}__{algorithm}__s{seed}`` (CleanRL style, without time)."""
-        return f"{Path(self.furniture).stem}__{self.reward}__{self.algorithm}__s{self.seed}"
+        """``{furniture}__{reward}__{algorithm}__s{seed}`` (CleanRL style, without time;
+        a ``MODULE:NAME`` reward gives its ``NAME``)."""
+        reward = reward_basename(self.reward)
+        return f"{Path(self.furniture).stem}__{reward}__{self.algorithm}__s{self.seed}"
 
     def save(self, path: Path) -> None:
         atomic_write_text(path, json.dumps(asdict(self), indent=2, sort_keys=True) + "\n")

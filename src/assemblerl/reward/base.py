@@ -16,6 +16,7 @@ environment treats alike) gives -1 and changes nothing.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -118,9 +119,18 @@ REWARDS: dict[str, type[Reward]] = {}
 """Registered rewards by name."""
 
 
+def _qualified(cls: type) -> str:
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
 def register_reward(cls: type[Reward]) -> type[Reward]:
-    """Class decorator registering ``cls`` under ``cls.name``."""
-    if not cls.name or cls.name in REWARDS:
+    """Class decorator registering ``cls`` under ``cls.name``.
+
+    Registering a class of the same module and name again (the module re-imported, e.g.
+    by :func:`importlib.reload`) replaces it; another class under a taken name is an
+    error."""
+    taken = REWARDS.get(cls.name)
+    if not cls.name or (taken is not None and _qualified(taken) != _qualified(cls)):
         raise ValueError(f"reward name {cls.name!r} is empty or taken")
     REWARDS[cls.name] = cls
     return cls
@@ -130,18 +140,56 @@ def reward_names() -> list[str]:
     return sorted(REWARDS)
 
 
-def reward_class(name: str) -> type[Reward]:
-    """The registered reward ``name``; :class:`ArgumentError` lists the valid names."""
+def split_reward_spec(spec: str) -> tuple[str | None, str]:
+    """``"my_rewards:mine"`` -> ``("my_rewards", "mine")``; a plain name -> ``(None,
+    name)``. :class:`ArgumentError` for a malformed spec."""
+    module, sep, name = spec.rpartition(":")
+    if not sep:
+        return None, spec
+    if not module or not name or ":" in module:
+        raise ArgumentError(f"reward {spec!r} must read NAME or MODULE:NAME")
+    return module, name
+
+
+def reward_basename(spec: str) -> str:
+    """The registered name of a reward spec (``"my_rewards:mine"`` -> ``"mine"``), e.g.
+    for run-directory names, which must not hold a colon (TensorBoard reads
+    ``NAME:PATH`` in ``--logdir`` as a named path)."""
+    return split_reward_spec(spec)[1]
+
+
+def reward_class(spec: str) -> type[Reward]:
+    """The registered reward ``spec`` names; :class:`ArgumentError` lists the valid names.
+
+    ``spec`` is a registered name, or ``MODULE:NAME``: ``MODULE`` is imported first (it
+    registers ``NAME`` with :func:`register_reward`), Gymnasium's convention for
+    ``gym.make("module:Env-v0")``. So a reward of one's own works wherever a reward name
+    does (``AssemblyEnv``, ``assemblerl train --reward``, grids, the audit), including in
+    the worker processes of a grid, which import the module again: it must be importable
+    there (installed, or on ``PYTHONPATH``)."""
+    module, name = split_reward_spec(spec)
+    if module is not None:
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name is None or not (module == exc.name or module.startswith(exc.name + ".")):
+                raise  # the module was found but imports something missing: its own bug
+            raise ArgumentError(
+                f"reward {spec!r}: cannot import module {module!r} ({exc}); it must be "
+                "installed or on PYTHONPATH (the assemblerl command does not add the "
+                "current folder: run PYTHONPATH=. assemblerl ...)"
+            ) from None
     cls = REWARDS.get(name)
     if cls is None:
-        raise ArgumentError(f"unknown reward {name!r}; valid: {reward_names()}")
+        where = f" (module {module!r} registered no reward {name!r})" if module else ""
+        raise ArgumentError(f"unknown reward {spec!r}{where}; valid: {reward_names()}")
     return cls
 
 
 def make_reward(name: str, preset: Preset | None = None, **overrides: object) -> Reward:
     """Build a registered reward.
 
-    :param name: a name in :data:`REWARDS`.
+    :param name: a name in :data:`REWARDS`, or ``MODULE:NAME`` (see :func:`reward_class`).
     :param preset: fills the config's ``n_th`` (if it has one) from the furniture preset.
     :param overrides: config fields to set, e.g. ``n_th=20``.
     :raises ValueError: unknown name (listing the valid ones) or unknown config field.
