@@ -1,4 +1,4 @@
-"""A reward of one's own: the README's example, and what ``tests/test_reward_plugins.py``
+"""A reward of one's own: the README's example, and what ``tests/test_plugins.py``
 runs through the environment, ``assemblerl train`` and an experiment grid.
 
 Use it by its module and name wherever a reward name is asked for, with this folder on

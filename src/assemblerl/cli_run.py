@@ -38,7 +38,9 @@ def train_command(
     library: Annotated[OptionalPath, typer.Option(help="Folder of IKEA XMLs.")] = None,
     out: Annotated[Path, typer.Option(help="Parent folder of run directories.")] = Path("runs"),
     registration: Annotated[str, typer.Option(help="robust or official.")] = "robust",
-    encoder: Annotated[str, typer.Option(help="pointnet2 or descriptor.")] = "pointnet2",
+    encoder: Annotated[
+        str, typer.Option(help="pointnet2, descriptor or MODULE:NAME.")
+    ] = "pointnet2",
     encoder_weights: Annotated[
         OptionalPath, typer.Option(help="PointNet++ state dict (PyG layout).")
     ] = None,
@@ -200,7 +202,9 @@ def benchmark_command(
     workers: Annotated[OptionalInt, typer.Option(help="Parallel runs (default: cores).")] = None,
     masked: Annotated[bool, typer.Option(help="MaskablePPO.")] = False,
     registration: Annotated[str, typer.Option(help="robust or official.")] = "robust",
-    encoder: Annotated[str, typer.Option(help="pointnet2 or descriptor.")] = "pointnet2",
+    encoder: Annotated[
+        str, typer.Option(help="pointnet2, descriptor or MODULE:NAME.")
+    ] = "pointnet2",
     stop_when_solved: Annotated[
         bool, typer.Option(help="Stop a run at its first correct assembly.")
     ] = False,

@@ -99,7 +99,7 @@ class TrainConfig:
     furniture: str = DEFAULT_FURNITURE
     """Furniture name (short paper names such as ``lack`` work with a library)."""
     reward: str = "assemblerl"
-    """Reward name (see :mod:`assemblerl.reward`)."""
+    """Reward name, or ``MODULE:NAME`` of one's own (see :mod:`assemblerl.plugins`)."""
     library: str | None = None
     """Folder of IKEA XMLs; None: the ``ASSEMBLERL_LIBRARY`` variable, else procedural."""
     steps: int = 4000
@@ -113,7 +113,7 @@ class TrainConfig:
     registration: str = "robust"
     """``robust`` or ``official`` (see :mod:`assemblerl.reward.scoring`)."""
     encoder: str = "pointnet2"
-    """Part encoder: ``pointnet2`` or ``descriptor``."""
+    """Part encoder: ``pointnet2``, ``descriptor`` or ``MODULE:NAME`` of one's own."""
     encoder_weights: str | None = None
     """PointNet++ state dict (PyG example layout); None: the weights shipped with the
     package."""

@@ -25,6 +25,7 @@ import torch
 from assemblerl.errors import ArgumentError
 from assemblerl.features.descriptors import DESCRIPTOR_DIM, as_point_cloud, part_descriptor
 from assemblerl.features.pointnet2 import PointNet2, load_encoder_weights
+from assemblerl.plugins import import_spec, unknown_name
 
 __all__ = [
     "DEFAULT_WEIGHTS",
@@ -229,16 +230,20 @@ ENCODERS: dict[str, Callable[..., PartEncoder]] = {
 }
 
 
-def encoder_factory(name: str) -> Callable[..., PartEncoder]:
-    """The registered encoder ``name``; :class:`ArgumentError` lists the valid names."""
-    try:
-        return ENCODERS[name]
-    except KeyError:
-        raise ArgumentError(
-            f"unknown part encoder {name!r}; valid: {', '.join(sorted(ENCODERS))}"
-        ) from None
+def encoder_factory(spec: str) -> Callable[..., PartEncoder]:
+    """The registered encoder ``spec`` names; :class:`ArgumentError` lists the valid names.
+
+    ``spec`` is a key of :data:`ENCODERS`, or ``MODULE:NAME``: ``MODULE`` is imported
+    first and adds ``NAME`` to :data:`ENCODERS` (a factory of :class:`PartEncoder`
+    taking no arguments; see :mod:`assemblerl.plugins`)."""
+    module, name = import_spec(spec, "part encoder")
+    factory = ENCODERS.get(name)
+    if factory is None:
+        raise ArgumentError(unknown_name(spec, module, name, "part encoder", sorted(ENCODERS)))
+    return factory
 
 
 def make_encoder(name: str, **kwargs: object) -> PartEncoder:
-    """Build a registered encoder by name, passing ``kwargs`` to its constructor."""
+    """Build a registered encoder by name (or ``MODULE:NAME``, see :func:`encoder_factory`),
+    passing ``kwargs`` to its constructor."""
     return encoder_factory(name)(**kwargs)

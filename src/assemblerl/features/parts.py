@@ -27,20 +27,32 @@ def part_clouds(furniture: Furniture, n_points: int = 2048, seed: int = 0) -> li
 def part_features(
     furniture: Furniture, encoder: PartEncoder, n_points: int = 2048, seed: int = 0
 ) -> np.ndarray:
-    """(N, feature_dim) float32 features of the parts (read-only, cached)."""
+    """(N, feature_dim) float32 features of the parts (read-only).
+
+    Cached by the encoder's ``repr``, which must then name its settings (the shipped
+    encoders' reprs do). An encoder with ``object``'s default repr is not cached: that
+    repr holds only the object's address, which a later, different encoder can reuse."""
+    if type(encoder).__repr__ is object.__repr__:
+        return _encode(furniture, encoder, n_points, seed)
     key = (
         furniture.name,
         furniture.source,
         tuple(furniture.part_names),
+        type(encoder).__module__,
         repr(encoder),
         n_points,
         seed,
     )
     hit = _CACHE.get(key)
     if hit is None:
-        hit = np.asarray(encoder.encode(part_clouds(furniture, n_points, seed)), np.float32)
-        hit.setflags(write=False)
+        hit = _encode(furniture, encoder, n_points, seed)
         if len(_CACHE) >= _CACHE_SIZE:
             _CACHE.pop(next(iter(_CACHE)))
         _CACHE[key] = hit
     return hit
+
+
+def _encode(furniture: Furniture, encoder: PartEncoder, n_points: int, seed: int) -> np.ndarray:
+    features = np.asarray(encoder.encode(part_clouds(furniture, n_points, seed)), np.float32)
+    features.setflags(write=False)
+    return features

@@ -16,12 +16,12 @@ environment treats alike) gives -1 and changes nothing.
 from __future__ import annotations
 
 import dataclasses
-import importlib
 from dataclasses import dataclass, field
 from typing import ClassVar
 
 from assemblerl.assembly.state import Outcome
 from assemblerl.errors import ArgumentError
+from assemblerl.plugins import import_spec, spec_basename, unknown_name
 from assemblerl.presets import Preset
 from assemblerl.reward.scoring import Score
 
@@ -140,49 +140,26 @@ def reward_names() -> list[str]:
     return sorted(REWARDS)
 
 
-def split_reward_spec(spec: str) -> tuple[str | None, str]:
-    """``"my_rewards:mine"`` -> ``("my_rewards", "mine")``; a plain name -> ``(None,
-    name)``. :class:`ArgumentError` for a malformed spec."""
-    module, sep, name = spec.rpartition(":")
-    if not sep:
-        return None, spec
-    if not module or not name or ":" in module:
-        raise ArgumentError(f"reward {spec!r} must read NAME or MODULE:NAME")
-    return module, name
-
-
 def reward_basename(spec: str) -> str:
     """The registered name of a reward spec (``"my_rewards:mine"`` -> ``"mine"``), e.g.
     for run-directory names, which must not hold a colon (TensorBoard reads
     ``NAME:PATH`` in ``--logdir`` as a named path)."""
-    return split_reward_spec(spec)[1]
+    return spec_basename(spec, "reward")
 
 
 def reward_class(spec: str) -> type[Reward]:
     """The registered reward ``spec`` names; :class:`ArgumentError` lists the valid names.
 
     ``spec`` is a registered name, or ``MODULE:NAME``: ``MODULE`` is imported first (it
-    registers ``NAME`` with :func:`register_reward`), Gymnasium's convention for
-    ``gym.make("module:Env-v0")``. So a reward of one's own works wherever a reward name
-    does (``AssemblyEnv``, ``assemblerl train --reward``, grids, the audit), including in
-    the worker processes of a grid, which import the module again: it must be importable
-    there (installed, or on ``PYTHONPATH``)."""
-    module, name = split_reward_spec(spec)
-    if module is not None:
-        try:
-            importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name is None or not (module == exc.name or module.startswith(exc.name + ".")):
-                raise  # the module was found but imports something missing: its own bug
-            raise ArgumentError(
-                f"reward {spec!r}: cannot import module {module!r} ({exc}); it must be "
-                "installed or on PYTHONPATH (the assemblerl command does not add the "
-                "current folder: run PYTHONPATH=. assemblerl ...)"
-            ) from None
+    registers ``NAME`` with :func:`register_reward`; see :mod:`assemblerl.plugins`). So a
+    reward of one's own works wherever a reward name does (``AssemblyEnv``, ``assemblerl
+    train --reward``, grids, the audit), including in the worker processes of a grid,
+    which import the module again: it must be importable there (installed, or on
+    ``PYTHONPATH``)."""
+    module, name = import_spec(spec, "reward")
     cls = REWARDS.get(name)
     if cls is None:
-        where = f" (module {module!r} registered no reward {name!r})" if module else ""
-        raise ArgumentError(f"unknown reward {spec!r}{where}; valid: {reward_names()}")
+        raise ArgumentError(unknown_name(spec, module, name, "reward", reward_names()))
     return cls
 
 

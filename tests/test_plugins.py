@@ -1,6 +1,7 @@
-"""Rewards of one's own, named ``MODULE:NAME``: resolved by importing the module, in this
-process and in a grid's spawned workers; bad specs give typed errors naming what failed.
-The reward is ``examples/my_rewards.py``, the README's example."""
+"""Rewards and part encoders of one's own, named ``MODULE:NAME``: resolved by importing
+the module, in this process and in a grid's spawned workers; bad specs give typed errors
+naming what failed. They are ``examples/my_rewards.py`` (the README's example) and
+``examples/my_encoders.py``."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from assemblerl.cli import app
 from assemblerl.env import AssemblyEnv
 from assemblerl.errors import ArgumentError
 from assemblerl.experiments import Cell, make_grid, run_grid
+from assemblerl.features.encoders import ENCODERS, encoder_factory
 from assemblerl.oracle import correct_sequences, split_actions
 from assemblerl.report import write_report
 from assemblerl.reward import REWARDS, Reward, make_reward, register_reward, reward_class
@@ -35,11 +37,13 @@ def plugins(monkeypatch, tmp_path):
     monkeypatch.setenv("PYTHONPATH", path.rstrip(os.pathsep))
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.syspath_prepend(str(EXAMPLES))
-    registered = dict(REWARDS)
+    registered, encoders = dict(REWARDS), dict(ENCODERS)
     yield tmp_path
     REWARDS.clear()
     REWARDS.update(registered)
-    for name in ("my_rewards", "broken_rewards"):  # only these: other modules stay loaded
+    ENCODERS.clear()
+    ENCODERS.update(encoders)
+    for name in ("my_rewards", "my_encoders", "broken_rewards"):  # other modules stay loaded
         sys.modules.pop(name, None)
 
 
@@ -171,3 +175,61 @@ def test_a_grid_runs_the_reward_in_spawned_workers(plugins):
         assert Path(r.run_dir).name.startswith("proc_stool_s1__part-median__")
         assert [row["timesteps"] for row in read_metrics(Path(r.run_dir))] == [32]
     assert f"| {SPEC} |" in write_report(plugins / "grid").read_text()  # "All rewards"
+
+
+ENCODER = "my_encoders:extents"
+
+
+def test_an_encoder_of_ones_own_gives_the_part_nodes_their_features(plugins):
+    assert encoder_factory(ENCODER).__name__ == "ExtentsEncoder"
+    env = AssemblyEnv("proc_table_s0", encoder=ENCODER, obs_layout="matrix", n_points=2000)
+    obs, _ = env.reset(seed=0)
+    top, leg = obs["node_features"][0], obs["node_features"][1]
+    # principal extents of the 0.98 x 0.51 x 0.02 m top; a leg is 0.43 m long
+    np.testing.assert_allclose(top[:3], [0.98, 0.51, 0.02], atol=0.01)
+    assert abs(leg[0] - 0.43) < 0.01 and leg[1] < 0.1
+    assert np.isclose(leg[3:19].sum(), 1.0) and not leg[19:].any()
+    with pytest.raises(ArgumentError, match="module 'my_encoders' registered no part encoder"):
+        AssemblyEnv("proc_table_s0", encoder="my_encoders:nope")
+    with pytest.raises(ArgumentError, match="part encoder 'no_such_encoders:x': cannot import"):
+        encoder_factory("no_such_encoders:x")
+
+
+def test_train_takes_an_encoder_of_ones_own(plugins):
+    out = plugins / "runs"
+    args = ["train", "proc_stool_s1", "--encoder", ENCODER, "--steps", "32", "--eval-every", "32"]
+    args += [
+        "--n-points",
+        "1000",
+        "--out",
+        str(out),
+        "--set",
+        "n_steps=32",
+        "--set",
+        "batch_size=32",
+    ]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    (run_dir,) = out.iterdir()
+    assert json.loads((run_dir / "config.json").read_text())["encoder"] == ENCODER
+
+
+def test_features_of_an_encoder_without_a_repr_of_its_own_are_not_cached():
+    """Its repr is its address, the same however its settings change (or for a new
+    encoder at a freed address): a cache keyed by it would return stale features."""
+    from assemblerl.features.parts import part_features
+    from assemblerl.furniture.procedural import from_name
+
+    class Constant:
+        name = "constant"
+        feature_dim = 256
+        value = 1.0
+
+        def encode(self, clouds):
+            return np.full((len(clouds), 256), self.value, dtype=np.float32)
+
+    table = from_name("proc_table_s0")
+    encoder = Constant()
+    assert part_features(table, encoder, n_points=64)[0, 0] == 1.0
+    encoder.value = 2.0
+    assert part_features(table, encoder, n_points=64)[0, 0] == 2.0
