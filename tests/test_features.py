@@ -385,7 +385,7 @@ def test_encoder_protocol_registry_and_validation():
     for name in ("pointnet2", "descriptor"):
         enc = make_encoder(name)
         assert isinstance(enc, PartEncoder) and enc.name == name
-    with pytest.raises(ValueError, match="descriptor, pointnet2"):
+    with pytest.raises(ValueError, match=r"valid: \['descriptor', 'pointnet2'\]"):
         make_encoder("dgcnn")
     for enc in (make_encoder("descriptor"), make_encoder("pointnet2")):
         with pytest.raises(ValueError, match="#1"):
