@@ -40,13 +40,9 @@ class PartMedianReward(Reward):
     Config = PartMedianConfig
 
     def attach(self, ctx: StepContext) -> RewardResult:
-        assert ctx.score is not None and ctx.attached is not None  # attaching actions
-        # distances to P^T of the registered points of P^t sampled on the new part
-        mine = ctx.score.part_distances(ctx.attached)
-        if len(mine) == 0:  # too small to get a point of P^t: nothing to judge it by
-            on_target = True
-        else:
-            on_target = float(np.median(mine)) <= self.config.tolerance * ctx.scale
-        value = self.config.correct if on_target else self.config.wrong
+        mine = ctx.score.part_distances(ctx.attached)  # new part's points -> P^T
+        # a part too small to get a point of P^t has nothing to judge it by
+        ok = len(mine) == 0 or np.median(mine) <= self.config.tolerance * ctx.scale
+        value = self.config.correct if ok else self.config.wrong
         # the terms sum to the reward and go into info["reward_terms"]
         return RewardResult(value, False, {"reward_part_median": value})
