@@ -233,3 +233,10 @@ def test_features_of_an_encoder_without_a_repr_of_its_own_are_not_cached():
     assert part_features(table, encoder, n_points=64)[0, 0] == 1.0
     encoder.value = 2.0
     assert part_features(table, encoder, n_points=64)[0, 0] == 2.0
+
+
+def test_audit_takes_a_reward_of_ones_own(plugins):
+    args = ["audit", "proc_stool_s1", "--reward", SPEC, "--orders", "1", "--wrong", "2"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert SPEC in result.output and "meet the goal" in result.output

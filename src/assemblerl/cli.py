@@ -10,6 +10,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from assemblerl.cli_assemble import assemble_command
+from assemblerl.cli_audit import audit_command
 from assemblerl.cli_console import console
 from assemblerl.cli_console import fail as _fail
 from assemblerl.cli_encoder import encoder_app
@@ -215,6 +216,7 @@ app.command("evaluate")(evaluate_command)
 app.command("benchmark")(benchmark_command)
 app.command("report")(report_command)
 app.command("assemble")(assemble_command)
+app.command("audit")(audit_command)
 app.add_typer(encoder_app, name="encoder")
 
 

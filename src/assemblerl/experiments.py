@@ -23,7 +23,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from assemblerl.env.assembly_env import LIBRARY_ENV, _default_library, check_names
+from assemblerl.env.assembly_env import LIBRARY_ENV, check_names, resolve_library
 from assemblerl.errors import ArgumentError, AssemblerlError, UnknownFurnitureError
 from assemblerl.files import folder_problem
 from assemblerl.furniture.library import furniture_path
@@ -185,7 +185,7 @@ def check_run_options(
         raise GridError(f"address {address!r} needs the ray backend, not {backend!r}")
 
 
-def _check_furniture(name: str, library: str | os.PathLike[str] | None) -> None:
+def check_furniture(name: str, library: str | os.PathLike[str] | None) -> None:
     """The names the env resolves (short paper names, library, procedural names), without
     loading anything."""
     if not isinstance(name, str) or not name.strip():
@@ -223,10 +223,10 @@ def check_cells(cells: Sequence[Cell], grid_dir: str | os.PathLike[str], base: T
             check_names(args["reward"], args["registration"], args["encoder"], args["scatter"])
         except ArgumentError as exc:
             raise GridError(str(exc)) from exc
-        library = _default_library(args["library"])
+        library = resolve_library(args["library"])
         key = (args["furniture"], None if library is None else str(library))
         if key not in checked:
-            _check_furniture(args["furniture"], library)
+            check_furniture(args["furniture"], library)
             checked.add(key)
         run_dir = Path(grid_dir) / config.run_name()
         if run_dir in owners:

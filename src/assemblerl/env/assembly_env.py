@@ -93,7 +93,8 @@ def _encoder_kwargs(name: str, weights: str | os.PathLike[str] | None) -> dict[s
     return {"weights": None} if str(weights) == "random" else {"weights": Path(weights)}
 
 
-def _default_library(library: str | os.PathLike[str] | None) -> str | os.PathLike[str] | None:
+def resolve_library(library: str | os.PathLike[str] | None) -> str | os.PathLike[str] | None:
+    """``library``, else the folder in ``ASSEMBLERL_LIBRARY``, else None (procedural)."""
     return library if library is not None else os.environ.get(LIBRARY_ENV) or None
 
 
@@ -212,7 +213,7 @@ class AssemblyEnv(gym.Env):
             base = furniture
         else:
             name = resolve_name(str(furniture))
-            base = load_furniture(name, _default_library(library), sites_per_part)
+            base = load_furniture(name, resolve_library(library), sites_per_part)
         self.preset = preset or preset_for(
             base, n_points=n_points, n_th=n_th, d_th=d_th, max_steps=max_steps
         )
