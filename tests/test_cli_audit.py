@@ -46,6 +46,7 @@ def test_audit_prints_the_library_counts_and_writes_every_step(tmp_path):
         (["--registration", "bogus"], "unknown registration 'bogus'"),
         (["--orders", "0"], "--orders must be >= 1"),
         (["--wrong", "-1"], "--wrong must be >= 1"),
+        (["--n-points", "0"], "--n-points must be >= 1, got 0"),
         (["lack"], "give the folder of its XMLs"),
         (["proc_nosuch_s0"], "unknown furniture 'proc_nosuch_s0'"),
     ],

@@ -81,7 +81,12 @@ def audit_command(
         return None if is_procedural_name(name) else library
 
     try:  # everything is checked before any work
-        for number, label in ((orders, "--orders"), (wrong, "--wrong")):
+        counts = [
+            (orders, "--orders"),
+            (wrong, "--wrong"),
+            (1 if n_points is None else n_points, "--n-points"),
+        ]
+        for number, label in counts:
             if number < 1:
                 raise ArgumentError(f"{label} must be >= 1, got {number}")
         for r in rewards:
