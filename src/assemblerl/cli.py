@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.markup import escape
@@ -11,7 +11,7 @@ from rich.table import Table
 
 from assemblerl.cli_assemble import assemble_command
 from assemblerl.cli_audit import audit_command
-from assemblerl.cli_console import console
+from assemblerl.cli_console import OptionalPath, console
 from assemblerl.cli_console import fail as _fail
 from assemblerl.cli_encoder import encoder_app
 from assemblerl.cli_run import (
@@ -36,7 +36,7 @@ library_app = typer.Typer(
 app.add_typer(library_app, name="library")
 
 LibraryOpt = Annotated[
-    Optional[Path],  # noqa: UP045 - typer needs Optional here on Python 3.10
+    OptionalPath,
     typer.Option(
         "--library", "-l", help="Folder of IKEA-format XMLs (default: procedural library)."
     ),

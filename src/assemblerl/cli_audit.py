@@ -10,13 +10,13 @@ from __future__ import annotations
 import csv
 import time
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.markup import escape
 from rich.table import Table
 
-from assemblerl.cli_console import console
+from assemblerl.cli_console import OptionalInt, OptionalNames, OptionalPath, console
 from assemblerl.cli_console import fail as _fail
 from assemblerl.errors import ArgumentError, AssemblerlError
 from assemblerl.furniture.procedural import DEFAULT_FURNITURE
@@ -39,30 +39,30 @@ STEP_COLUMNS = (
 
 def audit_command(
     furniture: Annotated[
-        Optional[list[str]],  # noqa: UP045
+        OptionalNames,
         typer.Argument(help="Furniture names (short paper names need --library)."),
     ] = None,
     reward: Annotated[
-        Optional[list[str]],  # noqa: UP045
+        OptionalNames,
         typer.Option(help="Rewards (repeat; MODULE:NAME for one of your own)."),
     ] = None,
     registration: Annotated[
-        Optional[list[str]],  # noqa: UP045
+        OptionalNames,
         typer.Option(help="robust, official or global (repeat)."),
     ] = None,
     library: Annotated[
-        Optional[Path],  # noqa: UP045
+        OptionalPath,
         typer.Option(help="Folder of IKEA XMLs (procedural names are found without it)."),
     ] = None,
     orders: Annotated[int, typer.Option(help="Correct orders to play.")] = 3,
     wrong: Annotated[int, typer.Option(help="Wrong actions tried at each state.")] = 8,
     n_points: Annotated[
-        Optional[int],  # noqa: UP045
+        OptionalInt,
         typer.Option(help="Points of P^t and P^T (default: the presets')."),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of poses, orders and wrong actions.")] = 0,
     out: Annotated[
-        Optional[Path],  # noqa: UP045
+        OptionalPath,
         typer.Option(help="CSV file of every audited step."),
     ] = None,
 ) -> None:

@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
-from typing import NoReturn
+from pathlib import Path
+from typing import NoReturn, Optional
 
 import typer
 from rich.console import Console
 from rich.markup import escape
 
 console = Console(width=110)
+
+# typer needs Optional here on Python 3.10 (it reads the annotation at run time)
+OptionalPath = Optional[Path]  # noqa: UP045
+OptionalInt = Optional[int]  # noqa: UP045
+OptionalStr = Optional[str]  # noqa: UP045
+OptionalNames = Optional[list[str]]  # noqa: UP045
+"""A repeatable option or variadic argument; None when not given."""
 
 
 def fail(exc: Exception | str) -> NoReturn:

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import shlex
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
-from assemblerl.cli_console import console
+from assemblerl.cli_console import OptionalPath, console
 from assemblerl.cli_console import fail as _fail
 from assemblerl.errors import AssemblerlError
 from assemblerl.features.encoders import default_weights_path
@@ -135,7 +135,7 @@ def pretrain_command(
 
 
 WeightsOpt = Annotated[
-    Optional[Path],  # noqa: UP045 - typer needs Optional here on Python 3.10
+    OptionalPath,
     typer.Option("--weights", "-w", help="Weights file (default: the shipped one)."),
 ]
 

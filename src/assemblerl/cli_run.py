@@ -3,20 +3,21 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.table import Table
 
-from assemblerl.cli_console import console
+from assemblerl.cli_console import (
+    OptionalInt,
+    OptionalNames,
+    OptionalPath,
+    OptionalStr,
+    console,
+)
 from assemblerl.cli_console import fail as _fail
 from assemblerl.errors import AssemblerlError
 from assemblerl.furniture.procedural import DEFAULT_FURNITURE
-
-OptionalPath = Optional[Path]  # noqa: UP045 - typer needs Optional on Python 3.10
-OptionalInt = Optional[int]  # noqa: UP045
-OptionalStr = Optional[str]  # noqa: UP045
-
 
 _NOT_SETTINGS = ("out", "resume", "config_file", "overrides")
 """``train`` parameters that are not run settings: every other one is replaced by
@@ -60,7 +61,7 @@ def train_command(
         ),
     ] = None,
     overrides: Annotated[
-        Optional[list[str]],  # noqa: UP045
+        OptionalNames,
         typer.Option(
             "--set",
             help="KEY=VALUE: set any TrainConfig field (learning_rate=1e-3, ent_coef=0, ...).",
@@ -186,11 +187,11 @@ def benchmark_command(
     steps: Annotated[int, typer.Option(help="Environment steps per run.")] = 4000,
     library: Annotated[OptionalPath, typer.Option(help="Folder of the paper's XMLs.")] = None,
     furniture: Annotated[
-        Optional[list[str]],  # noqa: UP045
+        OptionalNames,
         typer.Option(help="Furniture (repeat the option); default the paper's 11."),
     ] = None,
     reward: Annotated[
-        Optional[list[str]],  # noqa: UP045
+        OptionalNames,
         typer.Option(
             help="Rewards in place of the table's (repeat the option; MODULE:NAME for "
             "one of your own)."
