@@ -161,3 +161,34 @@ def test_a_corrupt_summary_is_not_finished(tmp_path, summary):
     assert not run_finished(tmp_path, 64)
     (tmp_path / "summary.json").write_text(json.dumps({"timesteps": 64}))
     assert run_finished(tmp_path, 64)
+
+
+def test_grid_record_keeps_earlier_invocations_once(tmp_path):
+    from assemblerl.experiments import GRID_FILE, grid_record
+
+    path = tmp_path / GRID_FILE
+    table1 = [Cell("proc_stool_s1", "assemblerl", 0)]
+    table3 = [Cell("proc_stool_s1", "bl1", 0), Cell("proc_stool_s1", "assemblerl", 0)]
+    first = grid_record(path, BASE, table1)
+    assert first["earlier"] == [] and first["cells"] == [
+        {"furniture": "proc_stool_s1", "reward": "assemblerl", "seed": 0}
+    ]
+    path.write_text(json.dumps(first))
+    assert grid_record(path, BASE, table1) == first  # a rerun adds nothing
+    second = grid_record(path, BASE, table3)
+    assert len(second["cells"]) == 2 and second["earlier"] == [
+        {"base": first["base"], "cells": first["cells"]}
+    ]
+    path.write_text(json.dumps(second))
+    third = grid_record(path, BASE, table1)  # back to the first: listed once, not as earlier
+    assert third["cells"] == first["cells"]
+    assert third["earlier"] == [{"base": second["base"], "cells": second["cells"]}]
+
+
+def test_an_unreadable_grid_record_is_refused_before_any_work(tmp_path):
+    grid = tmp_path / "grid"
+    grid.mkdir()
+    (grid / "grid.json").write_text("{not json")
+    with pytest.raises(GridError, match=r"grid\.json: not a grid record"):
+        run_grid(CELLS, grid, BASE)
+    assert sorted(p.name for p in grid.iterdir()) == ["grid.json"]

@@ -32,8 +32,10 @@ from assemblerl.presets import SHORT_NAMES, resolve_name
 from assemblerl.reward.base import reward_class
 from assemblerl.training import (
     SUMMARY_FILE,
+    RunDirectoryError,
     TrainConfig,
     atomic_write_text,
+    read_json,
     run_finished,
     train,
 )
@@ -240,6 +242,26 @@ def check_cells(cells: Sequence[Cell], grid_dir: str | os.PathLike[str], base: T
             raise GridError(f"{run_dir}: a cell's run directory exists and is not a folder")
 
 
+def grid_record(path: Path, base: TrainConfig, cells: Sequence[Cell]) -> dict[str, Any]:
+    """What ``grid.json`` holds after running ``cells`` with ``base``: this invocation's
+    ``base`` and ``cells``, and under ``earlier`` those of every earlier invocation in
+    the same folder that ran something else (a Table III grid run into a Table I one),
+    so the file describes every cell there. :class:`GridError` for an unreadable file."""
+    record = {"base": asdict(base), "cells": [asdict(c) for c in cells]}
+    record = json.loads(json.dumps(record))  # as read back: lists, not tuples
+    if not path.exists():
+        return {**record, "earlier": []}
+    try:
+        old = read_json(path, "the grid's record")
+        earlier = list(old.get("earlier", []))
+        previous = {"base": old["base"], "cells": old["cells"]}
+    except (RunDirectoryError, AttributeError, KeyError, TypeError) as exc:
+        raise GridError(f"{path}: not a grid record ({exc}); move it away to start anew") from exc
+    if previous != record and previous not in earlier:
+        earlier.append(previous)
+    return {**record, "earlier": [e for e in earlier if e != record]}
+
+
 def run_grid(
     cells: Sequence[Cell],
     grid_dir: str | os.PathLike[str],
@@ -256,11 +278,9 @@ def run_grid(
     cells = list(cells)
     grid_dir = Path(grid_dir)
     check_cells(cells, grid_dir, base)
+    record = grid_record(grid_dir / GRID_FILE, base, cells)
     grid_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(
-        grid_dir / GRID_FILE,
-        json.dumps({"base": asdict(base), "cells": [asdict(c) for c in cells]}, indent=2),
-    )
+    atomic_write_text(grid_dir / GRID_FILE, json.dumps(record, indent=2))
     base_dict = asdict(base)
     if backend == "ray":
         return _run_ray(cells, str(grid_dir), base_dict, address, workers)
