@@ -71,14 +71,11 @@ def audit_command(
     from assemblerl.env.assembly_env import check_names, resolve_library
     from assemblerl.experiments import check_furniture
     from assemblerl.files import check_output_file
-    from assemblerl.furniture.procedural import is_procedural_name
+    from assemblerl.furniture.library import library_for
 
     names = furniture or [DEFAULT_FURNITURE]
     rewards = reward or ["assemblerl", "assemblerl-plus"]
     modes = registration or ["robust"]
-
-    def folder(name: str) -> Path | None:
-        return None if is_procedural_name(name) else library
 
     try:  # everything is checked before any work
         counts = [
@@ -93,7 +90,7 @@ def audit_command(
             for mode in modes:
                 check_names(r, mode, "descriptor", "fixed")
         for name in names:
-            check_furniture(name, resolve_library(folder(name)))
+            check_furniture(name, resolve_library(library_for(name, library)))
         if out is not None:
             check_output_file(out)
     except (AssemblerlError, ValueError, FileNotFoundError) as exc:
@@ -114,7 +111,7 @@ def audit_command(
                     name,
                     rewards,
                     mode,
-                    folder(name),
+                    library_for(name, library),
                     n_orders=orders,
                     n_wrong=wrong,
                     seed=seed,

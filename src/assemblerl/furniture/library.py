@@ -50,6 +50,13 @@ def list_furniture(library: str | Path | None = None) -> list[str]:
     return sorted(p.stem for p in folder.glob("*.xml") if p.is_file())
 
 
+def library_for(name: str, library: str | Path | None) -> str | Path | None:
+    """The library to look ``name`` up in when one command mixes procedural names with
+    a folder's (the audit, the learning table): None (the built-in library) for a
+    procedural name, else ``library``."""
+    return None if procedural.is_procedural_name(name) else library
+
+
 def furniture_path(name: str, library: str | Path | None) -> Path | None:
     """The XML file of ``name`` (None for a procedural name without a library)."""
     if name.endswith(".xml") and Path(name).is_file():
