@@ -48,8 +48,8 @@ from assemblerl.errors import AssemblerlError
 from assemblerl.evaluation import EpisodeResult, run_episode
 from assemblerl.files import atomic_path
 from assemblerl.furniture.procedural import DEFAULT_FURNITURE
+from assemblerl.plugins import spec_basename
 from assemblerl.policy import policy_kwargs
-from assemblerl.reward.base import reward_basename
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
@@ -208,8 +208,9 @@ class TrainConfig:
 
     def run_name(self) -> str:
         """``{furniture}__{reward}__{algorithm}__s{seed}`` (CleanRL style, without time;
-        a ``MODULE:NAME`` reward gives its ``NAME``)."""
-        reward = reward_basename(self.reward)
+        a ``MODULE:NAME`` reward gives its ``NAME``: a path must not hold a colon, which
+        TensorBoard's ``--logdir`` reads as ``NAME:PATH``)."""
+        reward = spec_basename(self.reward, "reward")
         return f"{Path(self.furniture).stem}__{reward}__{self.algorithm}__s{self.seed}"
 
     def save(self, path: Path) -> None:

@@ -21,7 +21,7 @@ from typing import ClassVar
 
 from assemblerl.assembly.state import Outcome
 from assemblerl.errors import ArgumentError
-from assemblerl.plugins import import_spec, spec_basename, unknown_name
+from assemblerl.plugins import import_spec, unknown_name
 from assemblerl.presets import Preset
 from assemblerl.reward.scoring import Score
 
@@ -138,13 +138,6 @@ def register_reward(cls: type[Reward]) -> type[Reward]:
 
 def reward_names() -> list[str]:
     return sorted(REWARDS)
-
-
-def reward_basename(spec: str) -> str:
-    """The registered name of a reward spec (``"my_rewards:mine"`` -> ``"mine"``), e.g.
-    for run-directory names, which must not hold a colon (TensorBoard reads
-    ``NAME:PATH`` in ``--logdir`` as a named path)."""
-    return spec_basename(spec, "reward")
 
 
 def reward_class(spec: str) -> type[Reward]:
