@@ -22,7 +22,6 @@ import time
 from pathlib import Path
 
 from assemblerl.experiments import make_grid, run_grid
-from assemblerl.furniture.library import library_for
 from assemblerl.training import TrainConfig
 
 DEFAULT_LIBRARY = Path(__file__).resolve().parents[2] / "shared" / "furniture" / "assemblerl"
@@ -51,7 +50,7 @@ def main() -> None:
         for reward in args.rewards:
             for algo in args.algos:
                 base = TrainConfig(
-                    library=library_for(furniture, args.library),
+                    library=args.library,
                     steps=args.steps,
                     masked=algo == "maskable_ppo",
                     eval_every=args.eval_every,

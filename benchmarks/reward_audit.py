@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 
 from assemblerl.audit import audit_furniture, summarize
-from assemblerl.furniture.library import library_for
 from assemblerl.presets import SHORT_NAMES
 
 DEFAULT_LIBRARY = Path(__file__).resolve().parents[2] / "shared" / "furniture" / "assemblerl"
@@ -47,7 +46,7 @@ def main() -> None:
                 name,
                 args.rewards,
                 mode,
-                library_for(name, args.library),
+                args.library,
                 n_orders=args.orders,
                 n_wrong=args.wrong,
                 n_points=args.points,  # None: the presets'

@@ -71,7 +71,6 @@ def audit_command(
     from assemblerl.env.assembly_env import check_names, resolve_library
     from assemblerl.experiments import check_furniture
     from assemblerl.files import check_output_file
-    from assemblerl.furniture.library import library_for
 
     names = furniture or [DEFAULT_FURNITURE]
     rewards = reward or ["assemblerl", "assemblerl-plus"]
@@ -90,7 +89,7 @@ def audit_command(
             for mode in modes:
                 check_names(r, mode, "descriptor", "fixed")
         for name in names:
-            check_furniture(name, resolve_library(library_for(name, library)))
+            check_furniture(name, resolve_library(library))
         if out is not None:
             check_output_file(out)
     except (AssemblerlError, ValueError, FileNotFoundError) as exc:
@@ -111,7 +110,7 @@ def audit_command(
                     name,
                     rewards,
                     mode,
-                    library_for(name, library),
+                    library,
                     n_orders=orders,
                     n_wrong=wrong,
                     seed=seed,

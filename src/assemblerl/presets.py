@@ -20,6 +20,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from assemblerl.errors import ArgumentError
 from assemblerl.furniture.model import Furniture
 from assemblerl.geometry.measures import build_tree, incorrectness
 from assemblerl.geometry.sampling import PartSampler
@@ -42,8 +43,28 @@ class Preset:
     """Steps per episode before truncation."""
 
     def __post_init__(self) -> None:
-        if self.n_th < 0 or self.n_points < 10 or self.d_th <= 0.0 or self.max_steps < 1:
-            raise ValueError(f"invalid preset: {self}")
+        _check_types(
+            n_th=self.n_th, n_points=self.n_points, max_steps=self.max_steps, d_th=self.d_th
+        )
+        if self.n_th < 0 or self.n_points < 10 or not self.d_th > 0.0 or self.max_steps < 1:
+            raise ArgumentError(
+                f"invalid preset {self}: needs n_th >= 0, n_points >= 10, d_th > 0 and "
+                "max_steps >= 1"
+            )
+
+
+def _check_types(**values: object) -> None:
+    """:class:`ArgumentError` naming the first field of the wrong type (None is skipped):
+    a float or a bool would be compared or counted silently (``max_steps=2.5`` truncates
+    after 3 steps)."""
+    for name, value in values.items():
+        if value is None:
+            continue
+        if name == "d_th":
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.number)):
+                raise ArgumentError(f"d_th must be a number of metres, got {value!r}")
+        elif isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise ArgumentError(f"{name} must be an integer, got {value!r}")
 
 
 PAPER_PRESETS: dict[str, Preset] = {
@@ -97,16 +118,24 @@ def sampling_noise(furniture: Furniture, n_points: int, d_th: float = 0.015) -> 
     return incorrectness(b, build_tree(a), d_th)
 
 
-def derived_preset(furniture: Furniture, n_points: int | None = None) -> Preset:
-    """Settings for a furniture the paper did not use (see the module docstring)."""
+def derived_preset(
+    furniture: Furniture, n_points: int | None = None, d_th: float | None = None
+) -> Preset:
+    """Settings for a furniture the paper did not use (see the module docstring).
+
+    ``n_th`` is derived for the given ``n_points`` and ``d_th`` (the noise count depends
+    on both: at ``d_th`` = 5 mm a perfect table already has thousands of far points)."""
+    _check_types(n_points=n_points, d_th=d_th)
     if n_points is None:
         area = sum(p.area for p in furniture.parts)
         n_points = int(np.clip(round(area / SPACING**2, -3), 5000, 10000))
-    noise = sampling_noise(furniture, n_points)
+    d_th = Preset.d_th if d_th is None else d_th
+    noise = sampling_noise(furniture, n_points, d_th)
     return Preset(
         seed_part=None,
         n_th=max(10, 2 * noise),
         n_points=n_points,
+        d_th=d_th,
         max_steps=max(10, 2 * (furniture.n_parts - 1)),
     )
 
@@ -116,12 +145,26 @@ def preset_for(furniture: Furniture | str, **overrides: object) -> Preset:
 
     :param furniture: a furniture or its name (a name needs to be a paper one).
     :param overrides: fields to replace, e.g. ``n_points=2000``; None values are ignored.
+        A derived preset is derived for the overridden ``n_points`` and ``d_th``.
     """
     name = furniture if isinstance(furniture, str) else furniture.name
     preset = PAPER_PRESETS.get(resolve_name(name))
     if preset is None:
         if isinstance(furniture, str):
             raise KeyError(f"no paper preset for {name!r}; paper names: {sorted(SHORT_NAMES)}")
-        preset = derived_preset(furniture, overrides.get("n_points"))  # type: ignore[arg-type]
+        preset = derived_preset(
+            furniture,
+            overrides.get("n_points"),  # type: ignore[arg-type]
+            overrides.get("d_th"),  # type: ignore[arg-type]
+        )
+    return with_overrides(preset, **overrides)
+
+
+def with_overrides(preset: Preset, **overrides: object) -> Preset:
+    """``preset`` with the fields of ``overrides`` that are not None replaced (checked)."""
+    fields = {"seed_part", "n_th", "n_points", "d_th", "max_steps"}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ArgumentError(f"a preset has no fields {unknown}; it has {sorted(fields)}")
     changes = {k: v for k, v in overrides.items() if v is not None}
     return replace(preset, **changes) if changes else preset

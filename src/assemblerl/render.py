@@ -168,3 +168,37 @@ def render_furniture(furniture: Furniture, out: str | Path, show_sites: bool = T
     finally:
         plt.close(fig)
     return out
+
+
+def assembly_frame(
+    furniture: Furniture,
+    poses: np.ndarray,
+    parts: list[int],
+    size: int = 480,
+    title: str = "",
+) -> np.ndarray:
+    """(size, size, 3) uint8 picture of ``parts`` at ``poses``, the env's ``rgb_array``
+    frame. The view is fixed by the assembled furniture's extent (plus a margin for the
+    seed's scattered start), so that the frames of an episode line up in a video."""
+    fig = plt.figure(figsize=(size / 100, size / 100), dpi=100)
+    try:
+        ax = fig.add_subplot(111, projection="3d")
+        draw_assembly(ax, furniture, poses, parts, show_sites=False, max_faces=4000)
+        target = furniture.target_poses()
+        corners = np.concatenate(
+            [
+                p.mesh.vertices @ t[:3, :3].T + t[:3, 3]
+                for p, t in zip(furniture.parts, target, strict=True)
+            ]
+        )
+        lo, hi = corners.min(0), corners.max(0)
+        centre, half = (lo + hi) / 2, (hi - lo).max() / 2 * 1.4
+        for axis, c in zip("xyz", centre, strict=True):
+            getattr(ax, f"set_{axis}lim")(c - half, c + half)
+        ax.view_init(elev=22, azim=-60)
+        if title:
+            ax.set_title(title, fontsize=9)
+        fig.canvas.draw()
+        return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    finally:
+        plt.close(fig)

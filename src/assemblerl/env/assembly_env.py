@@ -30,7 +30,7 @@ from assemblerl.furniture.procedural import DEFAULT_FURNITURE
 from assemblerl.geometry.icp import ICPConfig
 from assemblerl.geometry.transforms import make_pose
 from assemblerl.groundtruth import GroundTruth
-from assemblerl.presets import Preset, preset_for, resolve_name
+from assemblerl.presets import Preset, preset_for, resolve_name, with_overrides
 from assemblerl.reward import StepContext, make_reward
 from assemblerl.reward.base import reward_class
 from assemblerl.reward.scoring import CloudScorer, Score, ScorerConfig, check_registration
@@ -102,6 +102,17 @@ SCATTER_MODES = ("fixed", "episode")
 """``scatter``: initial poses drawn once (the paper's protocol) or every episode."""
 
 
+def check_count(name: str, value: object, minimum: int) -> int:
+    """``value`` as an int of at least ``minimum``; :class:`ArgumentError` naming ``name``
+    for anything else (a float, a bool or a string would otherwise fail deep inside
+    numpy or be truncated silently)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ArgumentError(f"{name} must be an integer, got {value!r}")
+    if value < minimum:
+        raise ArgumentError(f"{name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
 def check_scatter(scatter: str) -> None:
     """:class:`ArgumentError` unless ``scatter`` is one of :data:`SCATTER_MODES`."""
     if scatter not in SCATTER_MODES:
@@ -164,20 +175,22 @@ class AssemblyEnv(gym.Env):
     ``furniture`` (name, path or :class:`Furniture`; short paper names such as
     ``"lack"`` work), ``reward``, ``library`` (folder of IKEA XMLs; default the
     ``ASSEMBLERL_LIBRARY`` environment variable, else the procedural library),
-    ``registration`` (``"robust"`` or ``"official"``), ``encoder`` (``"pointnet2"``,
+    ``registration`` (``"robust"``, ``"official"`` or ``"global"``), ``encoder`` (``"pointnet2"``,
     the default, ``"descriptor"`` or a :class:`PartEncoder`), ``encoder_weights``
     (PointNet++ state dict; default the weights shipped with the package, ``"random"``
     for a fixed random initialisation), ``preset`` and
     the overrides ``n_points``, ``n_th``, ``d_th``, ``max_steps``, ``seed_part``,
     ``scatter`` (``"fixed"`` or ``"episode"``), ``pose_seed``, ``sites_per_part``, ``cache_size``,
     ``reward_kwargs``, ``obs_layout``; ``icp_backend`` (``"auto"``, ``"numpy"`` or
-    ``"numba"``, see :class:`~assemblerl.geometry.icp.ICPConfig`).
+    ``"numba"``, see :class:`~assemblerl.geometry.icp.ICPConfig`); ``sample_seed`` (the
+    seed of the clouds' sampling); ``render_mode`` (None or ``"rgb_array"``: see
+    :meth:`render`). The overrides replace the fields of ``preset`` when one is given.
 
     ## Version History
     * v0: first version.
     """
 
-    metadata = {"render_modes": []}  # noqa: RUF012 - gymnasium's convention
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}  # noqa: RUF012 - gymnasium's
 
     def __init__(
         self,
@@ -209,13 +222,24 @@ class AssemblyEnv(gym.Env):
             raise ArgumentError(f"obs_layout must be 'flat' or 'matrix', got {obs_layout!r}")
         self.obs_layout = obs_layout
         check_scatter(scatter)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ArgumentError(
+                f"render_mode {render_mode!r} is not supported; valid: None, "
+                + ", ".join(repr(m) for m in self.metadata["render_modes"])
+            )
+        sites_per_part = check_count("sites_per_part", sites_per_part, 1)
+        cache_size = check_count("cache_size", cache_size, 0)
+        sample_seed = check_count("sample_seed", sample_seed, 0)
+        if pose_seed is not None:
+            pose_seed = check_count("pose_seed", pose_seed, 0)
         if isinstance(furniture, Furniture):
             base = furniture
         else:
             name = resolve_name(str(furniture))
             base = load_furniture(name, resolve_library(library), sites_per_part)
-        self.preset = preset or preset_for(
-            base, n_points=n_points, n_th=n_th, d_th=d_th, max_steps=max_steps
+        overrides = {"n_points": n_points, "n_th": n_th, "d_th": d_th, "max_steps": max_steps}
+        self.preset = (
+            preset_for(base, **overrides) if preset is None else with_overrides(preset, **overrides)
         )
         chosen_seed = seed_part if seed_part is not None else self.preset.seed_part
         self.furniture = base.with_seed(chosen_seed) if chosen_seed is not None else base
@@ -311,6 +335,20 @@ class AssemblyEnv(gym.Env):
         stats = self.scorer.stats
         return {"hits": stats.hits, "misses": stats.misses, "hit_rate": stats.hit_rate}
 
+    def render(self) -> np.ndarray | None:
+        """With ``render_mode="rgb_array"``, a (480, 480, 3) uint8 picture of the parts in
+        the assembly at their current poses (matplotlib, no screen needed; about a tenth
+        of a second); None without a render mode, as Gymnasium asks."""
+        if self.render_mode is None:
+            return None
+        self._require_reset("render")
+        from assemblerl.render import assembly_frame  # matplotlib only when rendering
+
+        title = f"{self.furniture.name}: {self.state.n_assembled}/{self.furniture.n_parts} parts"
+        return assembly_frame(
+            self.furniture, self.state.poses, self.state.assembled_parts, title=title
+        )
+
     def action_masks(self) -> np.ndarray:
         """(n_actions,) bool: the actions that attach a part (for MaskablePPO)."""
         self._require_reset("action_masks")
@@ -382,10 +420,14 @@ class AssemblyEnv(gym.Env):
     def _follow_registration(self, state: AssemblyState, score: Score) -> AssemblyState:
         """Official mode: after a step whose incorrectness is within ``n_th`` (the +5
         steps of Alg. 1), move the assembly by the ICP result, as the official code
-        does, so the next registration starts aligned."""
+        does, so the next registration starts aligned. ``n_th`` is the reward's own
+        (``reward_kwargs={"n_th": ...}``) when it has one, else the preset's: the
+        registration follows Alg. 1's test whatever the reward makes of the step, so
+        the ablations and baselines see the same mechanics as the paper's reward."""
         if self.scorer.config.registration != "official":
             return state
-        if score.measures.incorrectness > self.preset.n_th:
+        n_th = getattr(self.reward_fn.config, "n_th", self.preset.n_th)
+        if score.measures.incorrectness > n_th:
             return state
         poses = state.poses.copy()
         moved = state.in_assembly

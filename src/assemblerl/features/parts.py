@@ -6,6 +6,8 @@ policy where the part goes) and encoded by a :class:`~assemblerl.features.encode
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 
 from assemblerl.features.encoders import PartEncoder
@@ -29,15 +31,15 @@ def part_features(
 ) -> np.ndarray:
     """(N, feature_dim) float32 features of the parts (read-only).
 
-    Cached by the encoder's ``repr``, which must then name its settings (the shipped
-    encoders' reprs do). An encoder with ``object``'s default repr is not cached: that
-    repr holds only the object's address, which a later, different encoder can reuse."""
+    Cached by the parts' meshes (their content: a furniture built in code under a name
+    already used, e.g. a rescaled copy, gets features of its own) and the encoder's
+    ``repr``, which must then name its settings (the shipped encoders' reprs do). An
+    encoder with ``object``'s default repr is not cached: that repr holds only the
+    object's address, which a later, different encoder can reuse."""
     if type(encoder).__repr__ is object.__repr__:
         return _encode(furniture, encoder, n_points, seed)
     key = (
-        furniture.name,
-        furniture.source,
-        tuple(furniture.part_names),
+        tuple(_mesh_digest(p.mesh) for p in furniture.parts),
         type(encoder).__module__,
         repr(encoder),
         n_points,
@@ -56,3 +58,11 @@ def _encode(furniture: Furniture, encoder: PartEncoder, n_points: int, seed: int
     features = np.asarray(encoder.encode(part_clouds(furniture, n_points, seed)), np.float32)
     features.setflags(write=False)
     return features
+
+
+def _mesh_digest(mesh) -> bytes:
+    vertices = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    faces = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+    h = hashlib.blake2b(vertices.tobytes(), digest_size=16)
+    h.update(faces.tobytes())
+    return h.digest()

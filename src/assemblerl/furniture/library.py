@@ -50,21 +50,19 @@ def list_furniture(library: str | Path | None = None) -> list[str]:
     return sorted(p.stem for p in folder.glob("*.xml") if p.is_file())
 
 
-def library_for(name: str, library: str | Path | None) -> str | Path | None:
-    """The library to look ``name`` up in when one command mixes procedural names with
-    a folder's (the audit, the learning table): None (the built-in library) for a
-    procedural name, else ``library``."""
-    return None if procedural.is_procedural_name(name) else library
-
-
 def furniture_path(name: str, library: str | Path | None) -> Path | None:
-    """The XML file of ``name`` (None for a procedural name without a library)."""
+    """The XML file of ``name``; None for a procedural name (``proc_<family>_s<seed>``)
+    that ``library`` does not hold as ``NAME.xml`` (or without a library): the built-in
+    generator makes it, so a folder (or the ``ASSEMBLERL_LIBRARY`` variable) never hides
+    the embedded default, and an exported, edited copy in the folder still wins."""
     if name.endswith(".xml") and Path(name).is_file():
         return Path(name)
     if library is None:
         return None
     path = Path(library) / f"{name}.xml"
     if not path.is_file():
+        if procedural.is_procedural_name(name):
+            return None
         raise UnknownFurnitureError(name, list_furniture(library))
     return path
 

@@ -1,0 +1,162 @@
+"""The env's settings: preset overrides, argument types, the library variable, the part
+features' cache, official mode's registration following, and rgb_array rendering."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import assemblerl.env  # noqa: F401  (registers the ids)
+from assemblerl.env import AssemblyEnv
+from assemblerl.env.assembly_env import LIBRARY_ENV
+from assemblerl.errors import ArgumentError
+from assemblerl.features import parts as part_cache
+from assemblerl.features.encoders import make_encoder
+from assemblerl.furniture.export import export_mjcf
+from assemblerl.furniture.library import load_furniture
+from assemblerl.furniture.model import Furniture, Part
+from assemblerl.oracle import correct_sequences
+from assemblerl.presets import Preset, preset_for, sampling_noise
+
+FAST = dict(furniture="proc_table_s0", encoder="descriptor", n_points=2000)
+
+
+def _correct_sequence(env: AssemblyEnv) -> list[int]:
+    return next(correct_sequences(env.ground_truth, env.state, np.random.default_rng(0)))
+
+
+def test_derived_n_th_follows_d_th():
+    table = load_furniture("proc_table_s0")
+    default, tight = preset_for(table, n_points=5000), preset_for(table, n_points=5000, d_th=0.005)
+    assert default.n_th == max(10, 2 * sampling_noise(table, 5000, 0.015))
+    assert tight.d_th == 0.005 and tight.n_th == max(10, 2 * sampling_noise(table, 5000, 0.005))
+    # at 5 mm a perfect table already has far more far points than at 1.5 cm
+    assert tight.n_th > 2 * default.n_th
+    # the env's perfect assembly passes Alg. 1's count at the tighter distance too
+    env = AssemblyEnv(**{**FAST, "n_points": 5000}, d_th=0.005)
+    env.reset(seed=0)
+    rewards = [env.step(a)[1] for a in _correct_sequence(env)]
+    assert rewards == [5.0] * 4
+
+
+def test_overrides_apply_to_a_given_preset():
+    preset = Preset(seed_part=None, n_th=10, n_points=5000)
+    env = AssemblyEnv(**{**FAST, "n_points": None}, preset=preset, n_th=99, d_th=0.05, max_steps=3)
+    assert env.preset == Preset(seed_part=None, n_th=99, n_points=5000, d_th=0.05, max_steps=3)
+    env = AssemblyEnv(**FAST, preset=preset)
+    assert env.preset.n_points == 2000 and env.preset.n_th == 10
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"sites_per_part": 6.5}, "sites_per_part must be an integer, got 6.5"),
+        ({"sites_per_part": "6"}, "sites_per_part must be an integer, got '6'"),
+        ({"sites_per_part": True}, "sites_per_part must be an integer, got True"),
+        ({"sites_per_part": 0}, "sites_per_part must be >= 1, got 0"),
+        ({"sample_seed": -1}, "sample_seed must be >= 0, got -1"),
+        ({"pose_seed": -3}, "pose_seed must be >= 0, got -3"),
+        ({"pose_seed": 1.5}, "pose_seed must be an integer"),
+        ({"cache_size": -1}, "cache_size must be >= 0"),
+        ({"n_th": 2.5}, "n_th must be an integer, got 2.5"),
+        ({"max_steps": 2.5}, "max_steps must be an integer, got 2.5"),
+        ({"n_points": 3000.0}, "n_points must be an integer"),
+        ({"d_th": "1cm"}, "d_th must be a number of metres"),
+        ({"d_th": 0.0}, "needs n_th >= 0, n_points >= 10, d_th > 0"),
+        (
+            {"render_mode": "human"},
+            "render_mode 'human' is not supported; valid: None, 'rgb_array'",
+        ),
+    ],
+)
+def test_bad_settings_are_argument_errors_naming_them(kwargs, message):
+    with pytest.raises(ArgumentError, match=message.replace("(", r"\(").replace(".", r"\.")):
+        AssemblyEnv(**{**FAST, **kwargs})
+
+
+def test_numpy_integers_are_accepted():
+    env = AssemblyEnv(**FAST, sites_per_part=np.int64(6), pose_seed=np.int32(3))
+    assert env.furniture.sites_per_part == 6 and env.pose_seed == 3
+
+
+def test_library_variable_does_not_hide_procedural_names(tmp_path, monkeypatch):
+    """ASSEMBLERL_LIBRARY pointing at a folder without the procedural XMLs (here: one
+    other furniture) still lets the embedded default load; a copy in the folder wins."""
+    export_mjcf(load_furniture("proc_chair_s0"), tmp_path)
+    monkeypatch.setenv(LIBRARY_ENV, str(tmp_path))
+    env = gym.make("assemblerl/ProcTable-v0", encoder="descriptor", n_points=2000).unwrapped
+    assert env.furniture.name == "proc_table_s0" and env.furniture.source is None
+    assert AssemblyEnv(**FAST).furniture.source is None
+    chair = AssemblyEnv(**{**FAST, "furniture": "proc_chair_s0"}).furniture
+    assert chair.source is not None and str(tmp_path) in str(chair.source)
+
+
+def _scaled(furniture: Furniture, factor: float) -> Furniture:
+    parts = []
+    for p in furniture.parts:
+        mesh = p.mesh.copy()
+        mesh.apply_scale(factor)
+        parts.append(Part(p.name, mesh, p.target_pose, p.sites))
+    return Furniture(furniture.name, tuple(parts), furniture.seed, furniture.source)
+
+
+def test_feature_cache_keys_on_the_meshes():
+    """A furniture built in code under a name already used (same part names, other
+    meshes) gets features of its own, not the cached ones of the first."""
+    table = load_furniture("proc_table_s0")
+    big = _scaled(table, 2.0)
+    encoder = make_encoder("descriptor")
+    first = part_cache.part_features(table, encoder)
+    scaled = part_cache.part_features(big, encoder)
+    fresh = np.asarray(encoder.encode(part_cache.part_clouds(big)), np.float32)
+    assert not np.array_equal(first, scaled)
+    np.testing.assert_array_equal(scaled, fresh)
+    # the same content loaded again is a cache hit (the same read-only array)
+    assert part_cache.part_features(load_furniture("proc_table_s0"), encoder) is first
+
+
+def test_official_mode_follows_the_rewards_own_n_th():
+    """reward_kwargs n_th=0 rejects the first correct leg (its sampling noise alone is
+    more far points): the assembly must then stay where it was, as after any -5."""
+    env = AssemblyEnv(**FAST, registration="official", reward_kwargs={"n_th": 0})
+    env.reset(seed=0)
+    seed = env.furniture.seed
+    before = env.state.poses[seed].copy()
+    action = _correct_sequence(env)[0]
+    _, reward, _, _, info = env.step(action)
+    assert info["incorrectness"] > 0 and reward == -5.0
+    np.testing.assert_array_equal(env.state.poses[seed], before)
+    # with the preset's n_th the same step is +5 and the assembly follows the ICP
+    env = AssemblyEnv(**FAST, registration="official")
+    env.reset(seed=0)
+    _, reward, _, _, _ = env.step(action)
+    assert reward == 5.0 and not np.allclose(env.state.poses[seed], before)
+
+
+def test_rgb_array_frames():
+    env = AssemblyEnv(**FAST, render_mode="rgb_array")
+    env.reset(seed=0)
+    first = env.render()
+    assert first.shape == (480, 480, 3) and first.dtype == np.uint8
+    env.step(_correct_sequence(env)[0])
+    second = env.render()
+    assert second.shape == first.shape and not np.array_equal(first, second)
+    assert AssemblyEnv(**FAST).render() is None
+    made = gym.make(
+        "assemblerl/ProcTable-v0", encoder="descriptor", n_points=2000, render_mode="rgb_array"
+    )
+    made.reset(seed=0)
+    assert made.render().shape == (480, 480, 3)
+
+
+def test_checker_passes_with_its_render_check():
+    env = gym.make(
+        "assemblerl/ProcTable-v0", encoder="descriptor", n_points=2000, render_mode="rgb_array"
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env.unwrapped)
