@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from importlib import metadata
 
 import numpy as np
 import pytest
@@ -55,6 +56,13 @@ def test_run_directory_has_every_file(run_dir):
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["timesteps"] == 96 and summary["n_parts"] == 4
     assert not list(run_dir.glob("**/.*"))  # nothing half-written left behind
+    (record,) = json.loads((run_dir / "environment.json").read_text())
+    import torch
+
+    assert record["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert record["packages"]["torch"] == metadata.version("torch")
+    assert record["packages"]["stable-baselines3"] == metadata.version("stable-baselines3")
+    assert record["torch_threads"] == TrainConfig().torch_threads and record["cpu"]
 
 
 @pytest.mark.slow
@@ -84,6 +92,8 @@ def test_resume_continues_the_step_count(run_dir, tmp_path):
     rows = read_metrics(copy)
     assert [r["timesteps"] for r in rows] == [32, 64, 96, 128, 160]
     assert json.loads((copy / "summary.json").read_text())["timesteps"] == 160
+    # one environment record per start: the first training and the resume
+    assert len(json.loads((copy / "environment.json").read_text())) == 2
 
 
 def test_corrupt_run_files_raise_typed_errors(tmp_path):

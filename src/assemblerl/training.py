@@ -8,6 +8,8 @@ a killed one. A run directory holds::
     metrics.csv        one row per periodic deterministic evaluation
     summary.json       first step / wall-clock second the policy assembled correctly, last
                        evaluation, total time (rewritten at every evaluation)
+    environment.json   per start (train, then each resume): package versions, CPU and
+                       its vector path, threads (see :mod:`assemblerl.provenance`)
     best_model.zip     the policy of the best evaluation so far
     final_model.zip    the policy at the end
     checkpoints/       step_<n>.zip + state.json of the latest periodic checkpoint
@@ -50,10 +52,12 @@ from assemblerl.files import atomic_path
 from assemblerl.furniture.procedural import DEFAULT_FURNITURE
 from assemblerl.plugins import spec_basename
 from assemblerl.policy import policy_kwargs
+from assemblerl.provenance import environment_record
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
 SUMMARY_FILE = "summary.json"
+ENVIRONMENT_FILE = "environment.json"
 BEST_MODEL = "best_model.zip"
 FINAL_MODEL = "final_model.zip"
 CHECKPOINTS = "checkpoints"
@@ -460,6 +464,17 @@ class EvaluationCallback(BaseCallback):
         atomic_write_text(self.run_dir / SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
 
 
+def record_environment(run_dir: Path) -> None:
+    """Append this process's :func:`~assemblerl.provenance.environment_record` to the
+    run's ``environment.json`` (a list, one record per start of the run)."""
+    path = Path(run_dir) / ENVIRONMENT_FILE
+    records = read_json(path, "the run's environment record") if path.exists() else []
+    if not isinstance(records, list):
+        raise RunDirectoryError(f"{path}: not a list of environment records")
+    records.append(environment_record())
+    atomic_write_text(path, json.dumps(records, indent=2) + "\n")
+
+
 def _row(results: list[EpisodeResult], steps: int, seconds: float, env: AssemblyEnv) -> dict:
     return {
         "timesteps": steps,
@@ -574,6 +589,7 @@ def _learn(
 ) -> Path:
     threads = torch.get_num_threads()
     torch.set_num_threads(config.torch_threads)
+    record_environment(run_dir)
     env = _vec_env(config)
     try:
         if checkpoint is None:

@@ -1,0 +1,128 @@
+"""Where a result was computed: package versions, the CPU and its vector path, threads.
+
+Training is reproducible for a given seed *on one machine and software stack*: two runs
+of the same config give the same ``metrics.csv`` (wall-clock aside). Across machines
+they need not: PyTorch picks its kernels by the CPU's vector instructions
+(``torch.backends.cpu.get_cpu_capability()``: AVX-512, AVX2 or none) and MKL picks its
+code path by CPU, so the policy's floating-point results, and after enough PPO updates
+its choices, can differ while every reward stays bitwise the same (the geometry does
+not depend on them). The README's main job is such a case. :func:`environment_record`
+is what a run directory keeps of this (``environment.json``), so two runs that differ
+can be told apart; ``ATEN_CPU_CAPABILITY`` (e.g. ``default`` or ``avx2``, set before
+Python starts) pins PyTorch's path, ``MKL_CBWR`` MKL's.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+PACKAGES = (
+    "assemblerl",
+    "torch",
+    "numpy",
+    "scipy",
+    "gymnasium",
+    "stable-baselines3",
+    "sb3-contrib",
+    "torch-geometric",
+    "numba",
+    "pykdtree",
+    "trimesh",
+)
+"""Distributions whose versions a record lists (the ones results depend on)."""
+
+ENV_VARIABLES = (
+    "ATEN_CPU_CAPABILITY",
+    "MKL_CBWR",
+    "OMP_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "NUMBA_NUM_THREADS",
+    "ASSEMBLERL_LIBRARY",
+)
+"""Environment variables that change results or their speed, recorded when set."""
+
+
+def _version(name: str) -> str | None:
+    try:
+        return metadata.version(name)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+VECTOR_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_tile")
+"""CPU flags that decide which kernels PyTorch, MKL and numba pick (Linux names)."""
+
+
+def _cpuinfo(field: str) -> str | None:
+    try:
+        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
+            if line.split(":", 1)[0].strip() == field:
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return None
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo`` on Linux, else ``platform.processor()``)."""
+    return _cpuinfo("model name") or platform.processor() or platform.machine()
+
+
+def cpu_vector_flags() -> list[str] | None:
+    """Which of :data:`VECTOR_FLAGS` the CPU has (None where ``/proc/cpuinfo`` is not)."""
+    flags = _cpuinfo("flags")
+    return None if flags is None else [f for f in VECTOR_FLAGS if f in flags.split()]
+
+
+def source_commit() -> str | None:
+    """The git commit of the package's source tree (``+dirty`` with uncommitted
+    changes), or None when it is not a git checkout (an installed wheel)."""
+    root = Path(__file__).resolve().parents[2]
+    if not (root / ".git").exists():
+        return None
+
+    def git(*args: str) -> subprocess.CompletedProcess[str]:
+        command = ["git", "-C", str(root), *args]
+        return subprocess.run(command, capture_output=True, text=True, timeout=10, check=False)
+
+    try:
+        head = git("rev-parse", "HEAD")
+        if head.returncode != 0:
+            return None
+        dirty = git("status", "--porcelain", "--untracked-files=no", "--", "src")
+        return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def environment_record() -> dict[str, Any]:
+    """A JSON-ready description of this process's machine and software stack."""
+    import torch  # imported here: the record is also made where torch is loaded anyway
+
+    try:
+        import numba
+
+        numba_threads: int | None = numba.get_num_threads()
+    except ImportError:  # pragma: no cover - numba is a dependency
+        numba_threads = None
+    return {
+        "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "source_commit": source_commit(),
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "cpu": cpu_model(),
+        "cpu_vector_flags": cpu_vector_flags(),
+        "cpu_count": os.cpu_count(),
+        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "torch_threads": torch.get_num_threads(),
+        "numba_threads": numba_threads,
+        "packages": {name: _version(name) for name in PACKAGES},
+        "variables": {k: os.environ[k] for k in ENV_VARIABLES if k in os.environ},
+    }
