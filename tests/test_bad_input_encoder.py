@@ -122,6 +122,16 @@ def test_pretrain_refuses_a_record_path_that_is_a_folder(tmp_path, no_training):
     assert not out.exists()
 
 
+def test_pretrain_refuses_to_replace_a_json_that_is_not_its_record(tmp_path, no_training):
+    """``-o run/config.pt`` would have replaced the run's config.json by the record."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text('{"furniture": "proc_table_s0"}')
+    res = runner.invoke(app, ["encoder", "pretrain", "-o", str(run / "config.pt"), *QUICK])
+    assert "is not a pretraining record" in _one_line_error(res, str(run / "config.json"))
+    assert _files(tmp_path) == {"run/config.json": b'{"furniture": "proc_table_s0"}'}
+
+
 def test_check_output_path_accepts_new_folders_and_existing_weights(tmp_path):
     assert check_output_path(tmp_path / "a" / "b" / "enc.pt") == tmp_path / "a" / "b" / "enc.pt"
     assert not (tmp_path / "a").exists()  # nothing created by the check
@@ -160,7 +170,8 @@ def test_pretrain_writes_both_files_without_leaving_temp_files(tmp_path, fake_tr
 def test_failed_write_leaves_old_outputs_and_no_temp_files(tmp_path, fake_training, monkeypatch):
     out = tmp_path / "enc.pt"
     out.write_bytes(b"old weights")
-    record_path(out).write_bytes(b"old record")
+    old_record = b'{"config": {}, "classes": [], "history": []}'  # an earlier pretraining's
+    record_path(out).write_bytes(old_record)
 
     def broken(*args, **kwargs):
         raise OSError(28, "No space left on device")
@@ -168,7 +179,7 @@ def test_failed_write_leaves_old_outputs_and_no_temp_files(tmp_path, fake_traini
     monkeypatch.setattr(pretrain_mod, "_record", broken)
     res = runner.invoke(app, ["encoder", "pretrain", "-o", str(out), *QUICK])
     assert "No space left" in _one_line_error(res, str(out))
-    assert _files(tmp_path) == {"enc.pt": b"old weights", "enc.json": b"old record"}
+    assert _files(tmp_path) == {"enc.pt": b"old weights", "enc.json": old_record}
 
 
 # ----------------------------------------------------------------------------- info: record

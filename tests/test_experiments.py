@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import asdict
 
 import pytest
 
@@ -17,7 +18,7 @@ from assemblerl.experiments import (
     run_grid,
 )
 from assemblerl.report import write_report
-from assemblerl.training import TrainConfig, read_metrics, run_finished
+from assemblerl.training import SUMMARY_KEYS, TrainConfig, read_metrics, run_finished
 
 BASE = TrainConfig(
     furniture="proc_stool_s1",
@@ -160,7 +161,38 @@ def test_a_corrupt_summary_is_not_finished(tmp_path, summary):
     (tmp_path / "summary.json").write_bytes(summary)
     assert not run_finished(tmp_path, 64)
     (tmp_path / "summary.json").write_text(json.dumps({"timesteps": 64}))
+    assert not run_finished(tmp_path, 64)  # not what a run writes: keys missing
+    whole = dict.fromkeys(SUMMARY_KEYS) | {"timesteps": 64}
+    (tmp_path / "summary.json").write_text(json.dumps(whole))
     assert run_finished(tmp_path, 64)
+
+
+def test_a_cell_trained_with_other_settings_is_refused_before_any_work(tmp_path):
+    """A finished cell of other settings used to be skipped as done, while grid.json
+    recorded the new settings."""
+    grid = tmp_path / "grid"
+    cell = grid / CELLS[0].config(BASE).run_name()
+    cell.mkdir(parents=True)
+    other = TrainConfig(**{**asdict(CELLS[0].config(BASE)), "registration": "official"})
+    other.save(cell / "config.json")
+    with pytest.raises(
+        GridError, match=r"trained with other settings \(differs in \['registration'\]\)"
+    ):
+        run_grid(CELLS, grid, BASE)
+    assert sorted(p.name for p in grid.iterdir()) == [cell.name]
+    assert sorted(p.name for p in cell.iterdir()) == ["config.json"]
+
+
+def test_mean_curve_keeps_runs_that_stopped_early():
+    from assemblerl.report import mean_curve
+
+    solved_early = [{"timesteps": 64, "sr_con": 0.0}, {"timesteps": 128, "sr_con": 1.0}]
+    longer = [
+        {"timesteps": t, "sr_con": v} for t, v in ((64, 0.0), (128, 0.0), (192, 0.5), (256, 1.0))
+    ]
+    steps, values = mean_curve([solved_early, longer])
+    assert steps == [64, 128, 192, 256] and values == [0.0, 0.5, 0.75, 1.0]
+    assert mean_curve([longer[2:], solved_early]) == ([64, 128, 192, 256], [0.0, 1.0, 0.75, 1.0])
 
 
 def test_grid_record_keeps_earlier_invocations_once(tmp_path):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from assemblerl.env import AssemblyEnv
-from assemblerl.errors import UnknownFurnitureError
+from assemblerl.errors import ArgumentError, UnknownFurnitureError
 from assemblerl.evaluation import evaluate_policy, run_episode
 from assemblerl.oracle import correct_sequences
 from assemblerl.training import (
@@ -19,6 +19,7 @@ from assemblerl.training import (
     RunDirectoryError,
     TrainConfig,
     TrainConfigError,
+    check_policy_fits,
     load_model,
     make_env_fn,
     read_metrics,
@@ -232,11 +233,44 @@ def test_bad_metrics_and_checkpoint_state_name_their_file(tmp_path):
         '{"timesteps": 64, "wall_time": 1.0}',
         "[1, 2]",
         '{"model": "a.zip", "timesteps": "abc", "wall_time": 1.0}',
+        '{"model": "a.zip", "timesteps": 64, "wall_time": 1.0, "best": "x"}',
     ):
         state.write_text(text)
         with pytest.raises(RunDirectoryError, match="not a checkpoint state") as info:
             resume(tmp_path, progress_bar=False)
         assert str(state) in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("env_kwargs", "message"),
+    [
+        ({"furniture": "proc_chair_s0"}, r"set furniture \(the field 'furniture'\) as config"),
+        ({"reward": "cd", "pose_seed": 3}, r"pose_seed \(the field 'seed'\), reward"),
+        ({"preset": 1}, r"\['preset'\] take Python objects"),
+        ({"scatter_config": {}}, r"\['scatter_config'\] take Python objects"),
+        ({"colour": 1}, r"unknown AssemblyEnv arguments \['colour'\]"),
+    ],
+)
+def test_env_kwargs_cannot_replace_config_fields(env_kwargs, message):
+    """env_kwargs used to replace the config's own fields silently (a run named after
+    proc_table_s0 trained proc_chair_s0)."""
+    with pytest.raises(TrainConfigError, match=message):
+        TrainConfig(**TINY, env_kwargs=env_kwargs)
+
+
+def test_bad_env_values_write_nothing(tmp_path):
+    for env_kwargs in ({"reward_kwargs": [1]}, {"d_th": "far"}, {"sites_per_part": 6.5}):
+        with pytest.raises(ArgumentError):
+            train(TrainConfig(**TINY, env_kwargs=env_kwargs), out=tmp_path, progress_bar=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_metrics_file_without_its_header_is_refused(tmp_path):
+    """A header of other columns and no rows used to read as an empty file, so a resume
+    silently dropped the run's evaluations."""
+    (tmp_path / "metrics.csv").write_text("garbage\n")
+    with pytest.raises(RunDirectoryError, match=r"metrics\.csv: .*no column"):
+        read_metrics(tmp_path)
 
 
 def test_a_failing_train_writes_nothing(tmp_path):
@@ -298,3 +332,22 @@ def test_resume_after_a_kill_at_the_last_checkpoint_finishes_the_run(run_dir, tm
     expected = [32, 64] if metrics == "kept" else [64]  # evaluated again when none is left
     assert [r["timesteps"] for r in read_metrics(copy)] == expected
     assert json.loads((copy / "summary.json").read_text())["timesteps"] == 64
+
+
+@pytest.mark.slow
+def test_a_model_of_another_env_is_named_before_any_episode(run_dir):
+    policy = load_model(run_dir / FINAL_MODEL)
+    other = AssemblyEnv("proc_table_s0", encoder="descriptor", n_points=2000)
+    with pytest.raises(RunDirectoryError, match=r"final_model\.zip: the policy takes"):
+        check_policy_fits(policy, other, run_dir / FINAL_MODEL)
+    check_policy_fits(policy, make_env_fn(TrainConfig.load(run_dir / "config.json"))(), run_dir)
+
+
+def test_resume_refuses_other_options_out_included(tmp_path):
+    from typer.testing import CliRunner
+
+    from assemblerl.cli import app
+
+    result = CliRunner().invoke(app, ["train", "--resume", str(tmp_path), "--out", "elsewhere"])
+    assert result.exit_code == 2 and "give no other options" in result.output
+    assert not (tmp_path / "elsewhere").exists() and list(tmp_path.iterdir()) == []

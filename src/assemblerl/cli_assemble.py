@@ -115,7 +115,14 @@ def assemble_command(
         plot_measures,
         plot_training,
     )
-    from assemblerl.training import CONFIG_FILE, TrainConfig, load_model, make_env_fn, read_metrics
+    from assemblerl.training import (
+        CONFIG_FILE,
+        TrainConfig,
+        check_policy_fits,
+        load_model,
+        make_env_fn,
+        read_metrics,
+    )
 
     threads = torch.get_num_threads()
     try:
@@ -128,6 +135,7 @@ def assemble_command(
         torch.set_num_threads(config.torch_threads)
         policy = load_model(run_dir / model, masked=config.masked)
         env = make_env_fn(config)()
+        check_policy_fits(policy, env, run_dir / model)
         env.reset(seed=config.seed)
         plan = make_plan(policy, env, deterministic=deterministic)
         rows = read_metrics(run_dir)

@@ -38,7 +38,7 @@ def train_command(
     n_envs: Annotated[int, typer.Option(help="Vectorised environments.")] = 1,
     library: Annotated[OptionalPath, typer.Option(help="Folder of IKEA XMLs.")] = None,
     out: Annotated[Path, typer.Option(help="Parent folder of run directories.")] = Path("runs"),
-    registration: Annotated[str, typer.Option(help="robust or official.")] = "robust",
+    registration: Annotated[str, typer.Option(help="robust, official or global.")] = "robust",
     encoder: Annotated[
         str, typer.Option(help="pointnet2, descriptor or MODULE:NAME.")
     ] = "pointnet2",
@@ -81,8 +81,12 @@ def train_command(
             and getattr(ctx.get_parameter_source(name), "name", None) == "COMMANDLINE"
         ]
         if resume is not None:
-            if given or config_file is not None or overrides:
-                raise ValueError("--resume continues a run as configured: give no other options")
+            out_given = getattr(ctx.get_parameter_source("out"), "name", None) == "COMMANDLINE"
+            if given or config_file is not None or overrides or out_given:
+                raise ValueError(
+                    "--resume continues a run as configured, in its own folder: give no "
+                    "other options"
+                )
             run_dir = resume_run(resume)
         elif config_file is not None:
             if given:
@@ -116,7 +120,7 @@ def train_command(
 def _print_summary(run_dir: Path) -> None:
     import json
 
-    summary = json.loads((run_dir / "summary.json").read_text())
+    summary = json.loads((run_dir / "summary.json").read_text())  # checked by the run
     last = summary["last_evaluation"] or {}
     solved = summary["first_solved_step"]
     console.print(f"run directory: {run_dir}")
@@ -143,7 +147,13 @@ def evaluate_command(
 ) -> None:
     """SR_con and SR_a (geometric and label ground truth) of a trained policy."""
     from assemblerl.evaluation import EvaluationError, evaluate_policy
-    from assemblerl.training import CONFIG_FILE, TrainConfig, load_model, make_env_fn
+    from assemblerl.training import (
+        CONFIG_FILE,
+        TrainConfig,
+        check_policy_fits,
+        load_model,
+        make_env_fn,
+    )
 
     try:
         if episodes < 1:  # before the model is loaded (evaluate_policy checks it too)
@@ -151,6 +161,7 @@ def evaluate_command(
         config = TrainConfig.load(run_dir / CONFIG_FILE)
         policy = load_model(run_dir / model, masked=config.masked)
         env = make_env_fn(config)()
+        check_policy_fits(policy, env, run_dir / model)
         env.reset(seed=config.seed)
         rows = evaluate_policy(policy, env, episodes=episodes, seed=seed)
     except (AssemblerlError, ValueError, FileNotFoundError) as exc:
@@ -202,7 +213,7 @@ def benchmark_command(
     address: Annotated[OptionalStr, typer.Option(help="Ray cluster address.")] = None,
     workers: Annotated[OptionalInt, typer.Option(help="Parallel runs (default: cores).")] = None,
     masked: Annotated[bool, typer.Option(help="MaskablePPO.")] = False,
-    registration: Annotated[str, typer.Option(help="robust or official.")] = "robust",
+    registration: Annotated[str, typer.Option(help="robust, official or global.")] = "robust",
     encoder: Annotated[
         str, typer.Option(help="pointnet2, descriptor or MODULE:NAME.")
     ] = "pointnet2",

@@ -31,10 +31,12 @@ from assemblerl.furniture.procedural import default_library_names, is_procedural
 from assemblerl.presets import SHORT_NAMES, resolve_name
 from assemblerl.reward.base import reward_class
 from assemblerl.training import (
+    CONFIG_FILE,
     SUMMARY_FILE,
     RunDirectoryError,
     TrainConfig,
     atomic_write_text,
+    config_difference,
     read_json,
     run_finished,
     train,
@@ -237,9 +239,23 @@ def check_cells(cells: Sequence[Cell], grid_dir: str | os.PathLike[str], base: T
     problem = folder_problem(Path(grid_dir), (GRID_FILE,))
     if problem:
         raise GridError(f"{problem} (the grid directory)")
-    for run_dir in owners:
+    for run_dir, cell in owners.items():
         if run_dir.exists() and not run_dir.is_dir():
             raise GridError(f"{run_dir}: a cell's run directory exists and is not a folder")
+        saved_file = run_dir / CONFIG_FILE
+        if saved_file.is_file():
+            # a finished cell trained with other settings would otherwise be skipped as
+            # done, and the grid's record would describe settings it was not run with
+            try:
+                saved = TrainConfig.load(saved_file)
+            except RunDirectoryError as exc:
+                raise GridError(str(exc)) from exc
+            differ = config_difference(saved, cell.config(base))
+            if differ:
+                raise GridError(
+                    f"{run_dir}: cell {cell} was trained with other settings (differs in "
+                    f"{differ}); give the grid another folder"
+                )
 
 
 def grid_record(path: Path, base: TrainConfig, cells: Sequence[Cell]) -> dict[str, Any]:

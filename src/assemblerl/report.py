@@ -284,6 +284,23 @@ def write_csv(records: list[RunRecord], path: Path) -> None:
     atomic_write_text(path, _csv_text(records))
 
 
+def mean_curve(
+    curves: list[list[dict[str, float]]], key: str = "sr_con"
+) -> tuple[list[float], list[float]]:
+    """The mean of ``key`` over runs at every step any of them was evaluated at.
+
+    Each run counts with its latest evaluation at or before the step, also after its
+    last one: a run stopped early (``--stop-when-solved``) keeps the value it stopped
+    at, rather than cutting every seed's curve at the shortest run. A run not yet
+    evaluated at a step is left out of that step's mean."""
+    steps = sorted({row["timesteps"] for curve in curves for row in curve})
+    means = []
+    for step in steps:
+        seen = [[row[key] for row in curve if row["timesteps"] <= step] for curve in curves]
+        means.append(float(np.mean([values[-1] for values in seen if values])))
+    return steps, means
+
+
 def _curves_figure(records: list[RunRecord], curves: dict[Path, list[dict[str, float]]]):
     import matplotlib
 
@@ -302,9 +319,7 @@ def _curves_figure(records: list[RunRecord], curves: dict[Path, list[dict[str, f
             found = [c for c in found if c]
             if not found:
                 continue
-            length = min(len(c) for c in found)
-            steps = [c[i]["timesteps"] for i in range(length) for c in found[:1]]
-            values = np.mean([[c[i]["sr_con"] for i in range(length)] for c in found], axis=0)
+            steps, values = mean_curve(found)
             ax.plot(steps, values, marker="o", markersize=3, label=reward)
         ax.set_title(name)
         ax.set_xlabel("environment steps")

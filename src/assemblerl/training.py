@@ -96,6 +96,29 @@ _AT_LEAST_ONE = (
 """Integer fields that must be >= 1."""
 
 
+_ENV_FIELDS = {
+    "furniture": "furniture",
+    "reward": "reward",
+    "library": "library",
+    "registration": "registration",
+    "encoder": "encoder",
+    "encoder_weights": "encoder_weights",
+    "n_points": "n_points",
+    "n_th": "n_th",
+    "max_steps": "max_steps",
+    "scatter": "scatter",
+    "pose_seed": "seed",
+}
+"""AssemblyEnv arguments a :class:`TrainConfig` sets from its own fields (argument:
+field)."""
+
+_NOT_JSON = {
+    "preset": "the preset's fields as n_points, n_th, max_steps or env_kwargs d_th",
+    "scatter_config": "the scatter settings in Python (AssemblyEnv(scatter_config=...))",
+}
+"""AssemblyEnv arguments that take objects, with what to do instead."""
+
+
 @dataclass
 class TrainConfig:
     """Everything a training run depends on (saved as ``config.json``)."""
@@ -186,7 +209,20 @@ class TrainConfig:
         unknown = sorted(set(self.env_kwargs) - accepted)
         if unknown:
             raise TrainConfigError(
-                f"env_kwargs: unknown AssemblyEnv arguments {unknown}; valid: {sorted(accepted)}"
+                f"env_kwargs: unknown AssemblyEnv arguments {unknown}; valid: "
+                f"{sorted(accepted - set(_ENV_FIELDS) - set(_NOT_JSON))}"
+            )
+        # env_kwargs would silently replace the config's own fields (the run's name and
+        # the grid's cells are made from those), and objects cannot be a JSON config
+        taken = sorted(set(self.env_kwargs) & set(_ENV_FIELDS))
+        if taken:
+            fields = ", ".join(f"{k} (the field {_ENV_FIELDS[k]!r})" for k in taken)
+            raise TrainConfigError(f"env_kwargs: set {fields} as config fields, not env_kwargs")
+        objects = sorted(set(self.env_kwargs) & set(_NOT_JSON))
+        if objects:
+            raise TrainConfigError(
+                f"env_kwargs: {objects} take Python objects, not JSON values; set "
+                + "; ".join(_NOT_JSON[k] for k in objects)
             )
 
     @property
@@ -195,20 +231,8 @@ class TrainConfig:
 
     def env_arguments(self) -> dict[str, Any]:
         """Keyword arguments of every :class:`AssemblyEnv` of the run."""
-        return {
-            "furniture": self.furniture,
-            "reward": self.reward,
-            "library": self.library,
-            "registration": self.registration,
-            "encoder": self.encoder,
-            "encoder_weights": self.encoder_weights,
-            "n_points": self.n_points,
-            "n_th": self.n_th,
-            "max_steps": self.max_steps,
-            "scatter": self.scatter,
-            "pose_seed": self.seed,
-            **self.env_kwargs,
-        }
+        own = {argument: getattr(self, name) for argument, name in _ENV_FIELDS.items()}
+        return {**own, **self.env_kwargs}  # disjoint: checked in __post_init__
 
     def run_name(self) -> str:
         """``{furniture}__{reward}__{algorithm}__s{seed}`` (CleanRL style, without time;
@@ -314,6 +338,11 @@ def read_metrics(run_dir: Path) -> list[dict[str, float]]:
     try:
         with path.open(encoding="utf-8", newline="") as fh:
             reader = csv.DictReader(fh)
+            if reader.fieldnames is None:  # an empty file: no evaluation yet
+                return []
+            missing = sorted(set(METRIC_FIELDS) - set(reader.fieldnames))
+            if missing:  # a header without rows would otherwise read as no rows
+                raise KeyError(f"no column(s) {missing} in the header {reader.fieldnames}")
             rows = [{k: float(row[k]) for k in METRIC_FIELDS} for row in reader]
     except (OSError, UnicodeDecodeError, csv.Error, KeyError, TypeError, ValueError) as exc:
         raise RunDirectoryError(f"{path}: not a metrics file of {METRIC_FIELDS}: {exc!r}") from exc
@@ -372,6 +401,27 @@ def load_model(path: Path, env: Any = None, masked: bool | None = None) -> BaseA
         except Exception as exc:  # SB3 raises many kinds on a bad zip
             errors.append(f"{algo.__name__}: {exc}")
     raise RunDirectoryError(f"{path}: not a loadable model ({'; '.join(errors)})")
+
+
+def check_policy_fits(policy: BaseAlgorithm, env: AssemblyEnv, path: Path) -> None:
+    """:class:`RunDirectoryError` naming the model file when its policy was made for
+    other observation or action shapes than ``env``'s (a model of another run, or a
+    config edited after training), instead of the policy's own shape error mid-episode."""
+
+    def shapes(space: Any) -> Any:
+        inner = getattr(space, "spaces", None)
+        if inner is not None:
+            return {k: shapes(v) for k, v in inner.items()}
+        return getattr(space, "n", None) or space.shape
+
+    theirs = shapes(policy.observation_space), shapes(policy.action_space)
+    ours = shapes(env.observation_space), shapes(env.action_space)
+    if theirs != ours:
+        raise RunDirectoryError(
+            f"{path}: the policy takes observations {theirs[0]} and {theirs[1]} actions, but "
+            f"the run's config builds {ours[0]} and {ours[1]} ({env.furniture.name}): the "
+            "model is not this run's, or config.json changed after training"
+        )
 
 
 def _vec_env(config: TrainConfig) -> Any:
@@ -491,6 +541,23 @@ def _row(results: list[EpisodeResult], steps: int, seconds: float, env: Assembly
 # --------------------------------------------------------------------------- entry points
 
 
+def config_difference(saved: TrainConfig, config: TrainConfig) -> list[str]:
+    """The names of the fields in which two configs differ."""
+    names = [f.name for f in dataclasses.fields(config)]
+    return [name for name in names if getattr(saved, name) != getattr(config, name)]
+
+
+SUMMARY_KEYS = (
+    "timesteps",
+    "wall_time",
+    "first_solved_step",
+    "first_solved_seconds",
+    "last_evaluation",
+)
+"""What a finished run's ``summary.json`` holds (it is rewritten whole at every
+evaluation, so a file without them was not written by a run)."""
+
+
 def run_finished(run_dir: Path, steps: int) -> bool:
     """The run in ``run_dir`` wrote its final model and its summary counts at least
     ``steps`` steps (or it stopped early because it solved the furniture)."""
@@ -501,7 +568,7 @@ def run_finished(run_dir: Path, steps: int) -> bool:
         data = read_json(summary, "the run's summary")
     except RunDirectoryError:
         return False
-    if not isinstance(data, dict):
+    if not isinstance(data, dict) or not set(SUMMARY_KEYS) <= set(data):
         return False
     done = data.get("timesteps", 0)
     counted = isinstance(done, (int, float)) and not isinstance(done, bool)
@@ -528,11 +595,7 @@ def train(
     if (run_dir / CONFIG_FILE).exists():
         saved = TrainConfig.load(run_dir / CONFIG_FILE)
         if saved != config:
-            differ = [
-                f.name
-                for f in dataclasses.fields(config)
-                if getattr(saved, f.name) != getattr(config, f.name)
-            ]
+            differ = config_difference(saved, config)
             raise RunDirectoryError(
                 f"{run_dir}: holds a run of another config (differs in {differ}); "
                 "train into another folder, or resume that run as it is configured"
@@ -570,13 +633,26 @@ def resume(run_dir: str | os.PathLike[str], progress_bar: bool = True) -> Path:
         and isinstance(state.get("timesteps"), int)
         and state["timesteps"] >= 0
         and isinstance(state.get("wall_time"), (int, float))
+        and _is_score(state.get("best"))
     ):
         raise RunDirectoryError(
             f"{state_file}: not a checkpoint state (a JSON object with 'model', "
-            f"'timesteps' and 'wall_time'): {str(state)[:200]}"
+            f"'timesteps', 'wall_time' and optionally 'best', a list of numbers): "
+            f"{str(state)[:200]}"
         )
     checkpoint = run_dir / CHECKPOINTS / state["model"]
-    return _learn(config, run_dir, state, checkpoint, progress_bar)
+    # built first, as train() does: a bad argument (e.g. a MODULE:NAME reward whose
+    # module is not importable here) is one clear error, not tracebacks of env workers
+    eval_env = make_env_fn(config)()
+    return _learn(config, run_dir, state, checkpoint, progress_bar, eval_env)
+
+
+def _is_score(best: object) -> bool:
+    if best is None:
+        return True
+    return isinstance(best, list) and all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) for v in best
+    )
 
 
 def _learn(
@@ -589,7 +665,6 @@ def _learn(
 ) -> Path:
     threads = torch.get_num_threads()
     torch.set_num_threads(config.torch_threads)
-    record_environment(run_dir)
     env = _vec_env(config)
     try:
         if checkpoint is None:
@@ -598,6 +673,7 @@ def _learn(
             model = load_model(checkpoint, env=env, masked=config.masked)
             model.tensorboard_log = str(run_dir / "tb")
         callback = EvaluationCallback(config, run_dir, state, eval_env)
+        record_environment(run_dir)  # once everything this start needs is built
         remaining = config.steps - state["timesteps"]
         if remaining > 0:
             model.learn(

@@ -227,6 +227,14 @@ class AssemblyEnv(gym.Env):
                 f"render_mode {render_mode!r} is not supported; valid: None, "
                 + ", ".join(repr(m) for m in self.metadata["render_modes"])
             )
+        kinds = [
+            ("preset", preset, (Preset, type(None)), "a Preset or None"),
+            ("scatter_config", scatter_config, ScatterConfig, "a ScatterConfig"),
+            ("reward_kwargs", reward_kwargs, (dict, type(None)), "a dict of reward settings"),
+        ]
+        for label, value, kind, expected in kinds:
+            if not isinstance(value, kind):
+                raise ArgumentError(f"{label} must be {expected}, got {value!r}")
         sites_per_part = check_count("sites_per_part", sites_per_part, 1)
         cache_size = check_count("cache_size", cache_size, 0)
         sample_seed = check_count("sample_seed", sample_seed, 0)

@@ -177,7 +177,11 @@ def radius(
 
     * a pair is included when its squared distance, summed as ``(dx^2 + dy^2) + dz^2``, is
       strictly less than ``r * r`` -- the exact test of the torch_cluster kernels (so a
-      point at distance exactly ``r`` is *not* a neighbour);
+      point at distance exactly ``r`` is *not* a neighbour), evaluated in the points'
+      dtype, ``r * r`` included: with float32 points a pair within about one float32
+      rounding (1e-7 relative) of ``r`` may fall on the other side than in exact
+      arithmetic. Kept so: the shipped encoder weights were trained with this kernel, and
+      a change would move the part features of every furniture;
     * at most ``max_num_neighbors`` neighbours per ``y`` point: the ones with the lowest
       ``x`` indices, as the torch_cluster CUDA kernel does (its CPU kernel keeps the first
       ones in KD-tree traversal order, which is not index order; on randomly ordered

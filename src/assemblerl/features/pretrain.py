@@ -344,9 +344,12 @@ def check_output_path(out: str | os.PathLike[str]) -> Path:
     to it, before any training; returns ``out`` as a Path.
 
     Refused: a name whose record would be the weights file itself (suffix ``.json``), a
-    folder or other non-regular file at ``out`` or at its record path, and a parent
-    that is a file or cannot be created or written. Missing parent folders are fine
-    (they are created when the weights are written).
+    folder or other non-regular file at ``out`` or at its record path, a record path
+    holding a JSON file that is not a pretraining record (``-o run/config.pt`` would
+    replace a run's ``config.json``), and a parent that is a file or cannot be created
+    or written. Missing parent folders are fine (they are created when the weights are
+    written); an earlier pretraining's weights and record are replaced, as other
+    commands replace their own outputs.
 
     :raises PretrainFileError: naming the path and saying why.
     """
@@ -367,6 +370,17 @@ def check_output_path(out: str | os.PathLike[str]) -> Path:
             raise PretrainFileError(path, f"{what} is an existing folder, not a file")
         if path.exists() and not path.is_file():
             raise PretrainFileError(path, f"{what} exists and is not a regular file")
+    if rec.is_file():
+        try:
+            earlier = read_record(out)
+        except PretrainFileError:
+            earlier = None
+        if not (isinstance(earlier, dict) and {"config", "classes", "history"} <= set(earlier)):
+            raise PretrainFileError(
+                rec,
+                f"exists and is not a pretraining record; the weights {out.name} would replace "
+                "it with their record: choose another weights name, or move the file away",
+            )
     blocked = blocking_parent(out)
     if blocked is not None and not blocked.exists():  # dangling link: mkdir would fail
         raise PretrainFileError(blocked, "folder is a broken symbolic link")
