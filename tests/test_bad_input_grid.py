@@ -305,3 +305,21 @@ def test_cli_evaluate_rejects_fewer_than_one_episode(run_dir):
     # checked before the run is read: a folder that is no run still fails on --episodes
     missing = runner.invoke(app, ["evaluate", str(run_dir / "nope"), "--episodes", "-3"])
     _failed(missing, "--episodes must be >= 1", "got -3")
+
+
+def test_report_lists_where_the_runs_ran_and_names_a_corrupt_record(grid):
+    from assemblerl.provenance import environment_record
+
+    record = environment_record()
+    (grid / "run1" / "environment.json").write_text(json.dumps([record, record]))
+    assert _report(grid).exit_code == 0
+    text = (grid / "report.md").read_text()
+    section = text[text.index("## Where the runs ran") :]
+    row = next(line for line in section.splitlines() if line.startswith("| 1 |"))
+    assert record["torch_cpu_capability"] in row and record["packages"]["torch"] in row
+    assert "| 1 | not recorded" in section  # run2 has no record
+    (grid / "run2" / "environment.json").write_text('{"cpu": "x"}')
+    for name in REPORT_FILES:
+        (grid / name).unlink()
+    _failed(_report(grid), str(grid / "run2" / "environment.json"), "environment records")
+    _nothing_written(grid)

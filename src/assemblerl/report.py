@@ -19,6 +19,7 @@ from assemblerl.files import atomic_paths, folder_problem, folders_to_make, remo
 from assemblerl.presets import SHORT_NAMES
 from assemblerl.training import (
     CONFIG_FILE,
+    ENVIRONMENT_FILE,
     SUMMARY_FILE,
     RunDirectoryError,
     atomic_write_text,
@@ -420,6 +421,52 @@ def _write_all(folder: Path, files: dict[str, bytes]) -> None:
         raise
 
 
+def _environment_of(run_dir: Path) -> dict[str, Any] | None:
+    """The record of a run's first start (``environment.json``), None for a run trained
+    before run directories kept one; :class:`RunDirectoryError` names a corrupt file."""
+    path = run_dir / ENVIRONMENT_FILE
+    if not path.exists():
+        return None
+    data = read_json(path, "environment record")
+    if not (isinstance(data, list) and data and all(isinstance(r, dict) for r in data)):
+        raise RunDirectoryError(f"{path}: not a list of environment records")
+    return data[0]
+
+
+def _environments(records: list[RunRecord]) -> str:
+    """Where the runs ran, one row per distinct machine and software stack: policies
+    trained on other vector paths or package versions need not agree (see
+    :mod:`assemblerl.provenance`), so a grid spread over machines says so."""
+    groups: dict[tuple, int] = defaultdict(int)
+    for r in records:
+        env = _environment_of(r.run_dir)
+        if env is None:
+            groups[("not recorded (trained before runs kept environment.json)",) + ("",) * 4] += 1
+            continue
+        flags = env.get("cpu_vector_flags") or []
+        packages = env.get("packages") or {}
+        versions = ", ".join(f"{k} {v}" for k, v in packages.items() if k != "assemblerl" and v)
+        commit = env.get("source_commit")
+        shown = "not a git checkout" if not commit else str(commit)[:12]
+        if commit and str(commit).endswith("+dirty"):
+            shown += "+dirty"
+        key = (
+            shown,
+            f"{env.get('cpu', '?')} ({' '.join(flags)})",
+            str(env.get("torch_cpu_capability", "?")),
+            ", ".join(f"{k}={v}" for k, v in sorted((env.get("variables") or {}).items())) or "-",
+            versions,
+        )
+        groups[key] += 1
+    lines = [
+        "| runs | source commit | CPU (vector flags) | PyTorch kernels | variables | packages |",
+        "|---|---|---|---|---|---|",
+    ]
+    for key, count in sorted(groups.items(), key=lambda kv: -kv[1]):
+        lines.append(f"| {count} | " + " | ".join(key) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def _markdown(grid_dir: Path, records: list[RunRecord]) -> str:
     total_time = sum(r.wall_time for r in records)
     text = [
@@ -438,6 +485,10 @@ def _markdown(grid_dir: Path, records: list[RunRecord]) -> str:
         _reward_table(records, TABLE_REWARDS[3], PAPER_TABLE3),
         "\n## All rewards\n",
         _reward_table(records, list(dict.fromkeys(r.reward for r in records)), {}),
+        "\n## Where the runs ran\n",
+        "Each run's first start, from its `environment.json`; learning results are "
+        "reproducible on one machine and software stack, not necessarily across them.\n",
+        _environments(records),
         "\n![learning curves](curves.png)\n\n![success per reward](rewards.png)\n",
     ]
     return "\n".join(text)
