@@ -18,6 +18,7 @@ Run: ``python benchmarks/registration_bench.py`` (tree queries are single-thread
 
 from __future__ import annotations
 
+import argparse
 import time
 from collections.abc import Callable
 
@@ -124,4 +125,6 @@ def main(repeat: int = 5) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--repeat", type=int, default=5, help="median of this many calls")
+    main(parser.parse_args().repeat)

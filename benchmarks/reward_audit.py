@@ -36,6 +36,8 @@ def main() -> None:
         "--points", type=int, help="points of P^t and P^T instead of the presets' (all furniture)"
     )
     args = parser.parse_args()
+    if args.orders < 1 or args.wrong < 0:
+        parser.error(f"--orders must be >= 1 and --wrong >= 0, got {args.orders}, {args.wrong}")
     rows, saved = [], {}
     print("| furniture | registration | reward | correct accepted | wrong rejected | s |")
     print("|---|---|---|---|---|---|")

@@ -31,7 +31,7 @@ import time
 from assemblerl.complexity import correct_site_pairs, count_correct_sequences
 from assemblerl.furniture.library import load_furniture
 from assemblerl.groundtruth import GroundTruth, GroundTruthConfig
-from assemblerl.presets import PAPER_PRESETS
+from assemblerl.presets import PAPER_PRESETS, resolve_name
 
 PAPER = {  # name: (parts, correct, total) as printed in Table I of the paper
     "chair_agne_0007": (3, "2", "518 (sic; Eq. 3 gives 5184)"),
@@ -69,8 +69,11 @@ def main() -> None:
         "| label | assemblies | sym | pairs | all (Eq. 3) | seconds |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for name in args.names:
-        furniture = load_furniture(name, args.library)
+    for given in args.names:
+        # short paper names (lack) and paths work: the row and the paper's numbers go by
+        # the XML name
+        furniture = load_furniture(resolve_name(given), args.library)
+        name = furniture.name
         preset = PAPER_PRESETS.get(furniture.name)
         if args.seed_rule == "preset" and preset is not None and preset.seed_part is not None:
             furniture = furniture.with_seed(preset.seed_part)  # the paper's seed part

@@ -63,3 +63,15 @@ def test_bad_input_exits_2_before_any_work(tmp_path, monkeypatch, args, fragment
 def test_an_output_folder_is_refused(tmp_path):
     result = runner.invoke(app, [*ARGS, "--out", str(tmp_path)])
     assert result.exit_code == 2 and "is a folder" in result.output
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "fragment"), [({"n_orders": 0}, "n_orders"), ({"n_wrong": -1}, "n_wrong")]
+)
+def test_audit_furniture_refuses_counts_it_cannot_audit(kwargs, fragment):
+    """n_orders=0 used to end in an IndexError after building the environments."""
+    from assemblerl.audit import audit_furniture
+    from assemblerl.errors import ArgumentError
+
+    with pytest.raises(ArgumentError, match=fragment):
+        audit_furniture("proc_table_s0", ["assemblerl"], **kwargs)

@@ -330,3 +330,29 @@ def test_publish_replaces_the_outputs_of_an_earlier_plan(tmp_path):
     assert sorted(p.name for p in (out / "steps").iterdir()) == ["step_00.png", "step_01.png"]
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "plan.json", "steps"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda d: d.update(seed=99), r"plan: seed 99 is not a part index \(0\.\.3\)"),
+        (lambda d: d.update(seed="top"), "plan: seed must be int, got 'top'"),
+        (lambda d: d.update(sr_con="high"), "plan: sr_con must be float, got 'high'"),
+        (lambda d: d.update(steps="abc"), "plan: steps must be a list"),
+        (lambda d: d.update(steps=[{"a": 1}]), r"missing fields"),
+        (lambda d: d.update(steps=["ab"]), "a step is a JSON object"),
+        (lambda d: d["steps"][0].update(part=42), r"step 1: part 42 is not a part index"),
+        (lambda d: d["steps"][0].update(reward_terms=[1, 2]), "step 1: reward_terms must be"),
+        (lambda d: d["steps"][0].update(relative_pose=None), "attached step needs relative_pose"),
+    ],
+)
+def test_load_plan_checks_types_and_indices(oracle, tmp_path, change, message):
+    """Malformed plans used to load and then fail in the plots with untyped errors."""
+    plan, _ = oracle
+    data = plan.to_dict()
+    change(data)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(data))
+    with pytest.raises(PlanFormatError, match=message) as info:
+        load_plan(bad)
+    assert str(bad) in str(info.value)

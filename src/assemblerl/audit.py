@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from assemblerl.env.assembly_env import AssemblyEnv
+from assemblerl.errors import ArgumentError
 from assemblerl.oracle import correct_sequences, split_actions
 from assemblerl.reward.scoring import Score
 
@@ -114,7 +115,13 @@ def audit_furniture(
     The environments of all rewards share one scorer, so every state is registered once.
     Wrong steps: up to ``n_wrong`` random wrong attaching actions at every state of the
     first correct order (the state before each of its steps).
+
+    :raises ArgumentError: ``n_orders`` below 1 or ``n_wrong`` below 0, or a furniture
+        whose ground truth finds no correct order from the seed (nothing to audit).
     """
+    for label, value, low in (("n_orders", n_orders, 1), ("n_wrong", n_wrong, 0)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+            raise ArgumentError(f"{label} must be a whole number >= {low}, got {value!r}")
     envs = {}
     for name in rewards:
         env = AssemblyEnv(
@@ -130,6 +137,11 @@ def audit_furniture(
     rng = np.random.default_rng(seed)
     gt = first.ground_truth
     orders = list(correct_sequences(gt, first.state, rng, n_orders))
+    if not orders:
+        raise ArgumentError(
+            f"{first.furniture.name}: the ground truth finds no correct assembly order from "
+            f"the seed {first.furniture.seed_part.name!r}: nothing to audit"
+        )
     probes: list[tuple[int, list[int]]] = []  # (depth, actions): wrong step at the end
     state = first.state
     for depth, action in enumerate(orders[0]):

@@ -19,6 +19,8 @@ turned over still shows its legs pointing down).
 from __future__ import annotations
 
 import json
+import types
+import typing
 from collections.abc import Callable
 from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
@@ -48,7 +50,8 @@ class PlanStep:
 
     ``part`` is the part the action moves into the assembly, ``onto`` the assembled
     part it is joined to (for an invalid action: the part outside / inside the
-    assembly when there is one of each, else the action's first and second part).
+    assembly when there is one of each, else the action's second and first part,
+    ``j`` and ``i``, as for an attaching action whose ``j`` is outside).
     Sites are indices into the part's sites; ``*_real`` is False for distractors.
     Measures are those of the partial assembly after the step (an invalid action
     leaves them unchanged). ``correct`` (geometric ground truth of the attached part),
@@ -102,11 +105,20 @@ class PlanStep:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PlanStep:
+        if not isinstance(data, dict):
+            raise PlanFormatError(f"a step is a JSON object, got {data!r:.80}")
         data = dict(data)
+        what = f"step {data.get('step', '?')}"
         for key in ("relative_pose", "world_pose"):
             if data.get(key) is not None:
-                data[key] = _pose(data[key], key)
-        return cls(**_known(cls, data, "step"))
+                data[key] = _pose(data[key], f"{what}: {key}")
+        _known(cls, data, what)
+        _check_types(cls, data, what)
+        if data["outcome"] == ATTACHED and (
+            data.get("relative_pose") is None or data.get("world_pose") is None
+        ):
+            raise PlanFormatError(f"{what}: an attached step needs relative_pose and world_pose")
+        return cls(**data)
 
 
 @dataclass(frozen=True, eq=False)
@@ -177,10 +189,25 @@ class AssemblyPlan:
         version = data.get("version", PLAN_VERSION)
         if version != PLAN_VERSION:
             raise PlanFormatError(f"plan version {version!r}; this package reads {PLAN_VERSION}")
-        data["part_names"] = tuple(data.get("part_names", ()))
-        data["steps"] = tuple(PlanStep.from_dict(s) for s in data.get("steps", ()))
+        names, steps = data.get("part_names", ()), data.get("steps", ())
+        for key, value in (("part_names", names), ("steps", steps)):
+            if not isinstance(value, (list, tuple)):
+                raise PlanFormatError(f"plan: {key} must be a list, got {value!r:.80}")
+        data["part_names"] = tuple(names)
+        data["steps"] = tuple(PlanStep.from_dict(s) for s in steps)
         data["display_pose"] = _pose(data.get("display_pose"), "display_pose")
-        return cls(**_known(cls, data, "plan"))
+        _known(cls, data, "plan")
+        _check_types(cls, data, "plan")
+        n = len(data["part_names"])
+        indices = [("plan: seed", data["seed"])]
+        for step in data["steps"]:
+            indices += [(f"step {step.step}: {k}", getattr(step, k)) for k in ("part", "onto")]
+            if step.slot is not None:
+                indices.append((f"step {step.step}: slot", step.slot))
+        for label, index in indices:
+            if not 0 <= index < n:
+                raise PlanFormatError(f"{label} {index} is not a part index (0..{n - 1})")
+        return cls(**data)
 
 
 def _known(cls: type, data: dict[str, Any], what: str) -> dict[str, Any]:
@@ -193,6 +220,47 @@ def _known(cls: type, data: dict[str, Any], what: str) -> dict[str, Any]:
     if missing or unknown:
         raise PlanFormatError(f"{what}: missing fields {missing}, unknown fields {unknown}")
     return data
+
+
+def _fits(value: Any, hint: Any) -> bool:
+    """``value`` (as read from JSON, poses already arrays) is of the annotated type."""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_fits(value, h) for h in typing.get_args(hint))
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, (bool, np.bool_))
+    if hint is int:
+        return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+    if hint is float:
+        number = (int, float, np.integer, np.floating)
+        return isinstance(value, number) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    if hint is np.ndarray:
+        return isinstance(value, np.ndarray)
+    if origin is dict:
+        key, item = typing.get_args(hint)
+        return isinstance(value, dict) and all(
+            _fits(k, key) and _fits(v, item) for k, v in value.items()
+        )
+    if origin is tuple:
+        item = typing.get_args(hint)[0]
+        return isinstance(value, tuple) and all(_fits(v, item) for v in value)
+    return isinstance(value, hint)
+
+
+def _check_types(cls: type, data: dict[str, Any], what: str) -> None:
+    """:class:`PlanFormatError` naming the first field whose value is not of its type
+    (a plan is read back by the plots, which would fail on it far from the file)."""
+    hints = typing.get_type_hints(cls)
+    for f in fields(cls):
+        if f.name in data and not _fits(data[f.name], hints[f.name]):
+            raise PlanFormatError(
+                f"{what}: {f.name} must be {getattr(hints[f.name], '__name__', hints[f.name])}, "
+                f"got {data[f.name]!r:.80}"
+            )
 
 
 def _pose(value: Any, what: str) -> np.ndarray:
@@ -231,8 +299,6 @@ def load_plan(path: str | Path) -> AssemblyPlan:
         return AssemblyPlan.from_dict(data)
     except PlanFormatError as exc:
         raise PlanFormatError(f"{path}: {exc}") from exc
-    except TypeError as exc:
-        raise PlanFormatError(f"{path}: malformed plan: {exc}") from exc
 
 
 # --------------------------------------------------------------------------- playing

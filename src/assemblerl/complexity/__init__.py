@@ -2,7 +2,10 @@
 
 The number of all action sequences of an N-part furniture with S sites per part is
 ``prod_{i=1}^{N-1} i (N - i) S^2``: at step i the assembly holds i parts, N - i are out,
-and any site pair may be chosen (5184 for N = 3, 967,458,816 for N = 5 with S = 6).
+and any site pair may be chosen (5184 for N = 3, 967,458,816 for N = 5 with S = 6). This
+is the paper's count, and an upper bound of what the environment allows: a site that is
+already used cannot be chosen again there (4320 complete sequences for N = 3, S = 6), so
+the ratio of Table I is correct sequences over Eq. 3, as in the paper.
 
 The number of correct sequences is counted exhaustively: a depth-first search over the
 valid attaching actions that only follows correct steps, memoised on the reached state

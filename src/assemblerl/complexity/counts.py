@@ -18,7 +18,8 @@ from assemblerl.groundtruth import GroundTruth, GroundTruthConfig
 
 
 def n_sequences(n_parts: int, sites_per_part: int = 6) -> int:
-    """All action sequences (the paper's Eq. 3, with i running 1..N-1)."""
+    """All action sequences (the paper's Eq. 3, with i running 1..N-1; used sites counted
+    as free, as the paper counts, so an upper bound of the env's valid sequences)."""
     total = 1
     for i in range(1, n_parts):
         total *= i * (n_parts - i) * sites_per_part * sites_per_part
