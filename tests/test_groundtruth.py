@@ -342,3 +342,28 @@ def test_placement_errors_equal_trying_every_slot(name):
                 assert (errors[g], slots[g]) == pytest.approx(want, rel=0, abs=0)
                 checked += 1
     assert checked > 20
+
+
+def test_placement_memo_is_a_bounded_lru():
+    """The memo keeps at most memo_size entries, evicts the least recently used, and an
+    evicted pose is recomputed to the same errors and slots."""
+    furniture = load_furniture("proc_table_s0")
+    truth = GroundTruth(furniture)
+    truth.memo_size = 3
+    part = next(p for p in range(furniture.n_parts) if p != furniture.seed)
+    rng = np.random.default_rng(0)
+    poses = [random_pose(rng, 0.3) for _ in range(5)]
+    first = [tuple(a.copy() for a in truth.placement_errors(part, p)) for p in poses[:3]]
+    truth.placement_errors(part, poses[0])  # touched: poses[1] is now the oldest
+    truth.placement_errors(part, poses[3])
+    assert len(truth._memo) == 3
+    keys = [k for _, k in truth._memo]
+    assert np.round(poses[1], 6).tobytes() not in keys
+    assert np.round(poses[0], 6).tobytes() in keys
+    for p in poses[3:]:
+        truth.placement_errors(part, p)
+    assert len(truth._memo) == 3
+    for p, (errors, slots) in zip(poses[:3], first, strict=True):
+        again = truth.placement_errors(part, p)
+        np.testing.assert_array_equal(again[0], errors)
+        np.testing.assert_array_equal(again[1], slots)

@@ -41,6 +41,7 @@ cannot fill one slot: a part lying on an earlier attached part of the same shape
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -103,6 +104,10 @@ class GroundTruth:
     :param config: tolerances.
     """
 
+    memo_size: int = 1 << 16
+    """Placement errors kept in the LRU memo (about 0.5 kB each; results do not depend on
+    it, only the time to recompute an evicted one)."""
+
     def __init__(self, furniture: Furniture, config: GroundTruthConfig | None = None) -> None:
         self.furniture = furniture
         self.config = config or GroundTruthConfig()
@@ -111,7 +116,7 @@ class GroundTruth:
         self.classes = shape_classes(self.clouds, tol.equivalence)
         seed_cloud = self.clouds[furniture.seed]
         self.seed_symmetries = self_symmetries(seed_cloud, tol.symmetry * seed_cloud.diagonal)
-        self._memo: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self._memo: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._targets = furniture.target_poses()
         t_seed_inv = np.linalg.inv(self._targets[furniture.seed])
         # target poses of every part relative to the seed, one set per seed symmetry
@@ -166,11 +171,16 @@ class GroundTruth:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Per seed symmetry g: the smallest surface distance of ``part`` at
         ``relative_pose`` to an equivalent target slot under g (G,), and that slot (G,).
-        Memoised on (part, pose rounded to 1e-6): exhaustive counting asks again and again."""
+        Memoised on (part, pose rounded to 1e-6) in an LRU of :attr:`memo_size` entries:
+        exhaustive counting and long training runs ask again and again."""
         key = (part, np.round(relative_pose, 6).tobytes())
         hit = self._memo.get(key)
-        if hit is None:
-            hit = self._memo[key] = self._placement_errors(part, relative_pose)
+        if hit is not None:
+            self._memo.move_to_end(key)
+            return hit
+        hit = self._memo[key] = self._placement_errors(part, relative_pose)
+        if len(self._memo) > self.memo_size:
+            self._memo.popitem(last=False)
         return hit
 
     def _placement_errors(
