@@ -5,7 +5,8 @@ For every furniture of ``/work/shared/furniture/assemblerl`` (paper presets: 500
 10000 points) and registration mode, the attaching steps are the ground-truth oracle's:
 correct orders (:func:`~assemblerl.oracle.correct_sequences`) and, at every state along
 them, a few wrong attaching actions (:func:`~assemblerl.oracle.split_actions`). Each is
-timed through ``AssemblyEnv.step``:
+timed through ``AssemblyEnv.step``, up to the end of the episode (a correct step Alg. 1
+gives -10 ends it, as on Liden, and the states after it are not timed, as in the audit):
 
 * ``step``: uncached (its score evicted first): median and p90 ms, wall clock, and the
   CPU ms of the scoring alone (``score``; the rest of a step is ground truth for
@@ -110,10 +111,14 @@ def _env(name: str, mode: str, backend: str = "auto") -> AssemblyEnv:
     )
 
 
-def _replay(env: AssemblyEnv, prefix: list[int]) -> None:
+def _replay(env: AssemblyEnv, prefix: list[int]) -> bool:
+    """Reset and play ``prefix``; False if it ended the episode (no step follows it)."""
     env.reset(seed=0)
     for action in prefix:
-        env.step(action)
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            return False
+    return True
 
 
 def _child(env: AssemblyEnv, action: int) -> AssemblyState:
@@ -147,7 +152,8 @@ def time_steps(env: AssemblyEnv, sequences: list[list[int]], opts: Options) -> d
     rng = np.random.default_rng(1)
     for seq in sequences:
         for depth, action in enumerate(seq):
-            _replay(env, seq[:depth])
+            if not _replay(env, seq[:depth]):
+                break  # an episode never reaches the states past its end (as in the audit)
             assert env.state is not None
             for a in audit_actions(env, env.state, action, rng, opts):
                 for _ in range(opts.repeat):

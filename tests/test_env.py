@@ -34,6 +34,8 @@ def _rollout(env: AssemblyEnv, actions: list[int], seed: int) -> list:
     out = [env.reset(seed=seed)]
     for a in actions:
         out.append(env.step(a))
+        if out[-1][2] or out[-1][3]:
+            break
     return out
 
 
@@ -118,6 +120,11 @@ def test_wrong_and_invalid_steps(env):
     )
     _, reward, terminated, _, info = env.step(neither)
     assert (reward, terminated, info["outcome"]) == (-10.0, True, "neither_assembled")
+    # a step past the end is refused before its action is read, and changes nothing
+    with pytest.raises(ResetNeeded, match="ended after 1 steps"):
+        env.step(neither)
+    assert env.state.n_assembled == 1
+    env.reset(seed=0)
     with pytest.raises(InvalidActionError):
         env.step(env.n_actions)
 
@@ -157,6 +164,10 @@ def test_truncation_after_max_steps():
     assert env.step(both)[1:4] == (-1.0, False, False)
     _, _, terminated, truncated, info = env.step(both)
     assert (terminated, truncated) == (False, True) and "is_success" in info
+    with pytest.raises(ResetNeeded, match="ended after 3 steps"):
+        env.step(both)
+    env.reset(seed=0)
+    assert env.step(seq[0])[4]["outcome"] == "attached"
 
 
 def test_cached_step_equals_uncached():

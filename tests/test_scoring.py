@@ -172,13 +172,17 @@ def test_robust_anchors_cover_every_place_the_seed_fits() -> None:
 
     env = AssemblyEnv("shelf_liden_0922", library=PAPER, registration="robust")
     env.reset(seed=0)
-    (order,) = correct_sequences(env.ground_truth, env.state, np.random.default_rng(0), 1)
+    state = env.state
+    (order,) = correct_sequences(env.ground_truth, state, np.random.default_rng(0), 1)
+    f = env.furniture
+    # every state of the order, past where Alg. 1's -10 would end an episode (robust mode
+    # moves nothing after a step, so the states are the env's)
     for action in order:
-        env.step(action)
-        score = env.scorer.score(env.state)
-        for part in env.state.assembled_parts:
+        state = state.apply(f, decode(action, f.n_parts, f.sites_per_part))[0]
+        score = env.scorer.score(state)
+        for part in state.assembled_parts:
             far = np.mean(score.part_distances(part) > 0.03 * env.scorer.scale)
-            assert far < 0.05, (len(env.state.connections), part, far)
+            assert far < 0.05, (len(state.connections), part, far)
 
 
 @pytest.mark.parametrize("mode", ["official", "robust"])

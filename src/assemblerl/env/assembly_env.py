@@ -297,6 +297,8 @@ class AssemblyEnv(gym.Env):
         )
         self._initial_poses: np.ndarray | None = None
         self.state: AssemblyState | None = None
+        self._ended = False
+        """True once a step returned terminated or truncated, until the next reset."""
 
     # ------------------------------------------------------------------ observation
 
@@ -377,6 +379,7 @@ class AssemblyEnv(gym.Env):
             self._initial_poses = scatter_poses(self.furniture, rng, self.scatter_config)
         self.state = AssemblyState.initial(self.furniture, self._initial_poses)
         self._steps = 0
+        self._ended = False
         self._score = self.scorer.score(self.state)
         self.reward_fn.reset(self._score)
         return self._observation(), self._info(self._score, {}, None, None)
@@ -385,6 +388,12 @@ class AssemblyEnv(gym.Env):
         self, action: int | np.integer
     ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         self._require_reset("step")
+        if self._ended:
+            # Gymnasium leaves a step past the end undefined; here it would count steps
+            # beyond max_steps and pay rewards the episode's return never holds
+            raise ResetNeeded(
+                f"the episode ended after {self._steps} steps: call reset() before step()"
+            )
         # decode checks the type: an int, a numpy integer or a 0-d / 1-element integer
         # array (what SB3 and Gymnasium pass); a float or a bool is InvalidActionError
         act = decode(action, self.furniture.n_parts, self.furniture.sites_per_part)
@@ -418,6 +427,7 @@ class AssemblyEnv(gym.Env):
         truncated = bool(not terminated and self._steps >= self.preset.max_steps)
         info = self._info(self._score, result.terms, outcome, correct)
         if terminated or truncated:
+            self._ended = True
             info["is_success"] = bool(info["sr_a"])
         return self._observation(), float(result.reward), terminated, truncated, info
 
