@@ -8,6 +8,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from gymnasium.utils.env_checker import check_env
 
 import assemblerl.env  # noqa: F401  (registers the ids)
@@ -117,6 +118,27 @@ def test_feature_cache_keys_on_the_meshes():
     np.testing.assert_array_equal(scaled, fresh)
     # the same content loaded again is a cache hit (the same read-only array)
     assert part_cache.part_features(load_furniture("proc_table_s0"), encoder) is first
+
+
+def test_feature_cache_keys_on_every_encoder_setting(tmp_path):
+    """Encoders that differ only in the ReLU, the resampling seed or the content of
+    their weights file get features of their own, not the first one's from the cache."""
+    from assemblerl.features.encoders import PointNet2Encoder
+    from assemblerl.features.pointnet2 import PointNet2
+
+    table = load_furniture("proc_table_s0")
+    plain = part_cache.part_features(table, PointNet2Encoder(n_points=64), n_points=128)
+    relu = part_cache.part_features(table, PointNet2Encoder(n_points=64, relu=True), n_points=128)
+    assert relu is not plain and relu.min() >= 0.0 and plain.min() < 0.0
+    path = tmp_path / "w.pt"
+    torch.save(PointNet2().state_dict(), path)
+    first = part_cache.part_features(table, PointNet2Encoder(path, n_points=64, seed=0))
+    other_seed = part_cache.part_features(table, PointNet2Encoder(path, n_points=64, seed=1))
+    assert not np.array_equal(first, other_seed)
+    torch.manual_seed(1)
+    torch.save(PointNet2().state_dict(), path)  # the same path, other weights
+    again = part_cache.part_features(table, PointNet2Encoder(path, n_points=64, seed=0))
+    assert not np.array_equal(first, again)
 
 
 def test_official_mode_follows_the_rewards_own_n_th():

@@ -13,6 +13,7 @@ name; ``weights="default"`` is the PointNet++ pretrained by this package
 
 from __future__ import annotations
 
+import hashlib
 import importlib.resources
 import os
 from collections.abc import Callable, Sequence
@@ -162,10 +163,17 @@ class PointNet2Encoder:
         for p in model.parameters():
             p.requires_grad_(False)
         self.model = model
+        self.digest = _model_digest(model)
+        """blake2b of the model's parameters and buffers: its weights, whatever their file
+        holds now (part_features caches by the repr, which carries it)."""
 
     def __repr__(self) -> str:
-        src = str(self.weights) if self.pretrained else f"random init, seed={self.seed}"
-        return f"PointNet2Encoder({src}, n_points={self.n_points}, normalize={self.normalize!r})"
+        # every setting that changes a feature: part_features caches by this repr
+        src = str(self.weights) if self.pretrained else "random init"
+        return (
+            f"PointNet2Encoder({src}, digest={self.digest}, n_points={self.n_points}, "
+            f"seed={self.seed}, normalize={self.normalize!r}, relu={self.relu})"
+        )
 
     def prepare(self, points: np.ndarray, index: int | None = None) -> np.ndarray:
         """The (n_points, 3) float32 cloud actually fed to the network."""
@@ -199,6 +207,14 @@ class PointNet2Encoder:
             if self.num_threads is not None:
                 torch.set_num_threads(threads)
         return torch.cat(out).numpy().astype(np.float32, copy=False)
+
+
+def _model_digest(model: torch.nn.Module) -> str:
+    h = hashlib.blake2b(digest_size=8)
+    for name, tensor in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
 
 
 class DescriptorEncoder:
