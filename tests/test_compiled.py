@@ -191,3 +191,21 @@ def test_backend_names():
     assert resolve_backend("numpy") == "numpy"
     with pytest.raises(ValueError, match=r"unknown ICP backend 'gpu'.*numba"):
         ICPConfig(backend="gpu")
+
+
+def test_a_target_changed_in_place_is_compiled_anew(board):
+    """A writeable target is looked up by content each call: moved in place, it is a
+    new cloud (the identity shortcut would keep the stale one)."""
+    cloud = board.copy()
+    source = board[::4].copy()
+    config = ICPConfig(backend="numba")
+    icp(source, PointTree(cloud), cloud, config)
+    cloud += [0.5, 0.0, 0.0]
+    moved = icp(source, PointTree(cloud), cloud, config)
+    reference = icp(source, PointTree(cloud), cloud, ICPConfig(backend="numpy"))
+    np.testing.assert_allclose(moved.transformation, reference.transformation, atol=1e-9)
+    assert moved.transformation[0, 3] == pytest.approx(0.5, abs=1e-6)
+    # a read-only array owning its data (as the scorers' P^T) is taken by identity
+    frozen = board.copy()
+    frozen.setflags(write=False)
+    assert compiled.compiled_target(frozen) is compiled.compiled_target(frozen)

@@ -8,6 +8,8 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from assemblerl.errors import ArgumentError
+from assemblerl.geometry.icp import resolve_backend
 from assemblerl.geometry.registration import (
     ICPConfig,
     MultiStartConfig,
@@ -177,8 +179,19 @@ def test_icp_rejects_bad_input() -> None:
         icp(target, cKDTree(target[:10]), target)
     with pytest.raises(ValueError):
         icp(target, tree, target, init=np.eye(3))
-    with pytest.raises(ValueError):
-        ICPConfig(max_correspondence_distance=0.0)
+    bad = [
+        {"max_correspondence_distance": 0.0},
+        {"max_correspondence_distance": np.inf},  # the energy would be 0 * inf: NaN scores
+        {"relative_rmse": np.nan},  # a NaN threshold never stops the loop
+        {"relative_fitness": -1e-6},
+        {"cache_radius": np.nan},
+        {"cache_motion": 0.001, "cache_radius": np.nan},  # min() would skip a NaN here
+    ]
+    for kwargs in bad:
+        with pytest.raises(ArgumentError, match="invalid ICP settings"):
+            ICPConfig(**kwargs)
+    with pytest.raises(ArgumentError, match="unknown ICP backend 'nmba'"):
+        resolve_backend("nmba")
     with pytest.raises(ValueError):
         MultiStartConfig(n_refine=20)
 

@@ -918,9 +918,14 @@ KEEP_TARGETS = 4
 
 def compiled_target(points: np.ndarray) -> CompiledTarget:
     """The :class:`CompiledTarget` of ``points``, built on first use and kept for the
-    last ``KEEP_TARGETS`` clouds (by content: two scorers of one furniture share it)."""
+    last ``KEEP_TARGETS`` clouds (by content: two scorers of one furniture share it).
+
+    An array seen before is taken by identity, without hashing its content again, only
+    if it is read-only and owns its data (as the scorers' P^T): the content of any other
+    array may have changed in place since."""
     seen = _BY_ID.get(id(points))
-    if seen is not None and seen[0] is points:
+    frozen = not points.flags.writeable and points.flags.owndata
+    if seen is not None and seen[0] is points and frozen:
         key = seen[1]
     else:
         data = np.ascontiguousarray(points, dtype=np.float64)

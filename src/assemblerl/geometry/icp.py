@@ -19,6 +19,7 @@ cuts the iterations. By default the loop runs compiled (:attr:`ICPConfig.backend
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +39,8 @@ def resolve_backend(name: str) -> str:
     imported). Asking for numba where it is missing raises ``RuntimeError``."""
     from assemblerl.geometry import compiled  # deferred: it imports this module
 
+    if name not in BACKENDS:
+        raise ArgumentError(f"unknown ICP backend {name!r}; valid: {list(BACKENDS)}")
     if name == "auto":
         return "numba" if compiled.available() else "numpy"
     if name == "numba" and not compiled.available():
@@ -78,9 +81,17 @@ class ICPConfig:
 
     def __post_init__(self) -> None:
         counts_ok = min(self.anderson, self.max_iterations, self.cache_neighbours - 2) >= 0
+        # finite: an infinite correspondence distance makes the energy 0 * inf (NaN
+        # scores), and a NaN threshold never stops the loop (every comparison is False)
         lengths = (self.max_correspondence_distance, self.cache_radius, self.cache_motion)
-        if not (counts_ok and min(lengths) > 0.0):
-            raise ValueError(f"invalid ICP settings: {self}")
+        lengths_ok = all(math.isfinite(x) and x > 0.0 for x in lengths)
+        thresholds = (self.relative_fitness, self.relative_rmse)
+        thresholds_ok = all(math.isfinite(x) and x >= 0.0 for x in thresholds)
+        if not (counts_ok and lengths_ok and thresholds_ok):
+            raise ArgumentError(
+                f"invalid ICP settings (counts >= 0, cache_neighbours >= 2, distances finite "
+                f"and > 0, relative thresholds finite and >= 0): {self}"
+            )
         if self.backend not in BACKENDS:
             raise ArgumentError(f"unknown ICP backend {self.backend!r}; valid: {list(BACKENDS)}")
 
