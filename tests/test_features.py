@@ -116,6 +116,10 @@ def test_fps_rejects_bad_input():
         fps(torch.rand(10, 3), None, ratio=0.0)
     with pytest.raises(ValueError):
         fps(torch.rand(10, 3), torch.zeros(9, dtype=torch.long))
+    nan = torch.rand(10, 3)
+    nan[1, 0] = float("nan")
+    with pytest.raises(ValueError, match="non-finite"):
+        fps(nan, None, ratio=0.5)
 
 
 # ----------------------------------------------------------------------------- radius
@@ -145,6 +149,21 @@ def test_radius_cap_takes_lowest_x_indices_and_empty_examples():
     edges = radius(x, y, 0.1, bx, by, max_num_neighbors=3)
     assert edges.tolist() == [[1, 1, 1], [5, 6, 7]]
     assert radius(x, y[:0], 0.1, bx, by[:0]).shape == (2, 0)
+
+
+def test_radius_rejects_bad_input():
+    x = torch.rand(6, 3)
+    bad = x.clone()
+    bad[4, 0] = float("nan")  # in another example than y's: it used to empty every example
+    bx = torch.tensor([0, 0, 0, 1, 1, 1])
+    with pytest.raises(ValueError, match="non-finite"):
+        radius(bad, x[:1], 0.5, bx, torch.tensor([0]))
+    with pytest.raises(ValueError, match="r must be"):
+        radius(x, x[:1], -1.0)
+    with pytest.raises(ValueError, match="r must be"):
+        radius(x, x[:1], float("nan"))
+    with pytest.raises(ValueError, match="same dtype"):
+        radius(x, x[:1].double(), 0.5)
 
 
 def test_radius_is_strict():

@@ -41,6 +41,17 @@ def test_matches_brute_force(cloud, k: int, bound: float) -> None:
     np.testing.assert_array_equal(index, ck[1])
 
 
+@pytest.mark.parametrize("bound", [np.inf, 0.5])
+def test_more_neighbours_than_points_follow_ckdtree(bound: float) -> None:
+    data = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    query = np.array([[0.0, 0.0, 0.0], [0.9, 0.1, 0.0]])
+    dist, index = PointTree(data).query(query, k=3, distance_upper_bound=bound)
+    want = cKDTree(data).query(query, k=3, distance_upper_bound=bound)
+    np.testing.assert_allclose(dist, want[0], rtol=1e-12)
+    np.testing.assert_array_equal(index, want[1])
+    assert np.isinf(dist[:, 2]).all() and (index[:, 2] == 2).all()
+
+
 def test_batched_and_empty_queries(cloud) -> None:
     data, query = cloud
     tree = PointTree(data)

@@ -15,6 +15,7 @@ from assemblerl.geometry.registration import (
     MultiStartConfig,
     TargetIndex,
     icp,
+    refine_starts,
     rigid_fit,
     robust_register,
 )
@@ -194,6 +195,9 @@ def test_icp_rejects_bad_input() -> None:
         resolve_backend("nmba")
     with pytest.raises(ValueError):
         MultiStartConfig(n_refine=20)
+    for starts in (np.empty((0, 4, 4)), np.eye(4)):
+        with pytest.raises(ValueError, match="starts must be a non-empty"):
+            refine_starts(target, tree, target, starts)
 
 
 # ----------------------------------------------------------------------------- robust

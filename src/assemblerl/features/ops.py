@@ -54,6 +54,10 @@ def _check_points(name: str, pos: Tensor) -> None:
         raise ValueError(f"{name} must be a 2-D tensor (N, D), got {getattr(pos, 'shape', pos)}")
     if not pos.is_floating_point():
         raise ValueError(f"{name} must be a floating point tensor, got {pos.dtype}")
+    if not bool(torch.isfinite(pos).all()):
+        # a NaN makes the pre-filter's bound NaN: radius() would drop every pair of every
+        # example, fps() pick the NaN point again and again
+        raise ValueError(f"{name} has non-finite coordinates")
 
 
 def _check_batch(name: str, batch: Tensor | None, n: int, device: torch.device) -> Tensor:
@@ -198,6 +202,10 @@ def radius(
     _check_points("y", y)
     if x.size(1) != y.size(1):
         raise ValueError(f"x and y must have the same dimension, got {x.size(1)} and {y.size(1)}")
+    if x.dtype != y.dtype:
+        raise ValueError(f"x and y must have the same dtype, got {x.dtype} and {y.dtype}")
+    if not (math.isfinite(r) and r >= 0.0):
+        raise ValueError(f"r must be a finite distance >= 0, got {r}")
     if max_num_neighbors < 1:
         raise ValueError(f"max_num_neighbors must be >= 1, got {max_num_neighbors}")
     device = x.device

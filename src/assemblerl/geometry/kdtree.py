@@ -58,7 +58,13 @@ class PointTree:
             return np.empty(out), np.empty(out, dtype=np.int64)
         bound = None if np.isinf(distance_upper_bound) else float(distance_upper_bound)
         dist, index = self._tree.query(flat, k=k, distance_upper_bound=bound)
-        return dist.reshape(out), index.astype(np.int64).reshape(out)
+        index = index.astype(np.int64)
+        if k > self.n:
+            # without a bound pykdtree fills the missing neighbours with garbage (huge
+            # distances, index 2**32 - 1): make them cKDTree's inf and n
+            missing = index >= self.n
+            dist[missing], index[missing] = np.inf, self.n
+        return dist.reshape(out), index.reshape(out)
 
 
 Tree = PointTree | cKDTree

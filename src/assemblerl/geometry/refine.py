@@ -219,6 +219,9 @@ def refine_starts(
     Returns the full-resolution results, best (smallest ``score``) first.
     """
     src, target = check_inputs(source, target_tree, target_points)
+    shape = np.shape(starts)
+    if len(shape) != 3 or shape[1:] != (4, 4) or shape[0] == 0:
+        raise ValueError(f"starts must be a non-empty (S, 4, 4) array of poses, got {shape}")
     order = np.random.default_rng(search.seed).permutation(len(src))
     accelerated = replace(config, anderson=config.anderson or search.anderson)
     middle = src[order[: search.refine_points]]
