@@ -419,3 +419,93 @@ def test_library_errors_keep_their_old_types():
     assert issubclass(InvalidSeedError, KeyError)
     assert issubclass(LibraryFolderError, FileNotFoundError)
     assert issubclass(OutputPathError, AssemblerlError)
+
+
+# --- 10. repeated names, paths, folders (session 18 review) ------------------------------
+
+
+def test_a_mesh_declared_twice_is_an_error(library):
+    """MuJoCo refuses it; the loader used to keep the last one (a leg got the top's mesh)."""
+    xml = _edit(
+        library,
+        f'<mesh name="leg1" file="{NAME}/leg1.stl" scale="1 1 1" />',
+        f'<mesh name="leg1" file="{NAME}/leg1.stl" scale="1 1 1" />\n'
+        f'    <mesh name="leg1" file="{NAME}/top.stl" scale="1 1 1" />',
+    )
+    with pytest.raises(FurnitureFormatError, match="<mesh name='leg1'> is declared twice"):
+        load_mjcf(xml)
+
+
+def test_a_site_twice_in_one_body_is_an_error(library):
+    site = '<site name="leg-table,0,90,180,270,conn_site1" pos="0.0 0.0 0.217"'
+    xml = library / f"{NAME}.xml"
+    text = xml.read_text()
+    start = text.index(site)
+    line = text[start : text.index("/>", start) + 2]
+    xml.write_text(text.replace(line, line + "\n      " + line, 1))
+    with pytest.raises(FurnitureFormatError, match="appears twice in body 'leg1'"):
+        load_mjcf(xml)
+
+
+def test_default_mesh_classes_are_not_assets(library):
+    _edit(library, "<asset>", '<default>\n    <mesh scale="1 1 1" />\n  </default>\n  <asset>')
+    assert load_mjcf(library / f"{NAME}.xml").n_parts == 5
+
+
+@pytest.mark.parametrize("value", ["6", None, 2.5, True])
+def test_xml_sites_per_part_must_be_an_integer(library, value):
+    with pytest.raises(FurnitureValueError, match="sites_per_part must be an integer"):
+        load_mjcf(library / f"{NAME}.xml", sites_per_part=value)
+
+
+def test_missing_xml_path_and_folder_say_so(tmp_path):
+    with pytest.raises(FurnitureFormatError, match="file not found"):
+        load_furniture(str(tmp_path / "nope.xml"))
+    (tmp_path / "dir.xml").mkdir()
+    with pytest.raises(FurnitureFormatError, match="is a folder"):
+        load_furniture(str(tmp_path / "dir.xml"))
+    with pytest.raises(FurnitureFormatError, match="is a folder, not an XML file"):
+        load_mjcf(tmp_path / "dir.xml")
+    _fails(["library", "show", str(tmp_path / "nope.xml"), "--no-count"], "file not found")
+
+
+def test_a_missing_library_folder_is_an_error_for_procedural_names_too(tmp_path):
+    """A mistyped folder (or ASSEMBLERL_LIBRARY) used to be passed over silently."""
+    with pytest.raises(LibraryFolderError, match="does not exist"):
+        load_furniture(NAME, tmp_path / "missing")
+    _fails(
+        ["library", "show", NAME, "--library", str(tmp_path / "missing"), "--no-count"],
+        "does not exist",
+    )
+
+
+@pytest.mark.parametrize("alias", ["proc_table_s00", "proc_table_s0\n", "proc_table_s\u0663"])
+def test_procedural_names_have_one_spelling(alias):
+    with pytest.raises(UnknownFurnitureError):
+        load_furniture(alias)
+
+
+def test_a_library_file_named_like_a_short_name_is_not_hidden(library):
+    """``lack.xml`` of one's own is loaded as ``lack``, not taken for table_lack_0825."""
+    for path in library.iterdir():
+        if path.name.startswith(NAME):
+            path.rename(library / path.name.replace(NAME, "lack"))
+    xml = library / "lack.xml"
+    xml.write_text(xml.read_text().replace(f'"{NAME}/', '"lack/'))
+    result = runner.invoke(
+        app, ["library", "show", "lack", "--library", str(library), "--no-count"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "(5 parts)" in result.output
+
+
+def test_a_failed_export_removes_the_folders_it_made(tmp_path, monkeypatch):
+    import trimesh
+
+    def broken(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(trimesh.Trimesh, "export", broken)
+    with pytest.raises(OSError, match="disk full"):
+        export_mjcf(generate("table", 0), tmp_path / "new" / "a" / "b")
+    assert _files(tmp_path) == []

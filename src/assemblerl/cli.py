@@ -51,7 +51,7 @@ def _load(name: str, library: Path | None, sites_per_part: int):
     ``train`` accept), or exit 2 with a one-line error."""
     from assemblerl.presets import resolve_name
 
-    resolved = resolve_name(name)
+    resolved = resolve_name(name, library)
     try:
         return load_furniture(resolved, library, sites_per_part)
     except UnknownFurnitureError as exc:
@@ -137,10 +137,13 @@ def library_show(
     )
     total = n_sequences(furniture.n_parts, furniture.sites_per_part)
     if count:
-        result = count_correct_sequences(furniture, truth)
-        loose = count_correct_sequences(
-            furniture, GroundTruth(furniture, GroundTruthConfig(symmetry="part"))
-        )
+        # exhaustive: seconds on the paper's furniture, much longer on some others (a
+        # part without real sites, placed by its distractors only): say so while it runs
+        with console.status("counting correct sequences exhaustively (--no-count skips it)"):
+            result = count_correct_sequences(furniture, truth)
+            loose = count_correct_sequences(
+                furniture, GroundTruth(furniture, GroundTruthConfig(symmetry="part"))
+            )
         console.print(
             f"combinatorial complexity: {result.correct:,} / {total:,} correct sequences "
             f"(ratio {result.ratio:.3g})\n  {loose.correct:,} if each part may use its own "

@@ -196,7 +196,7 @@ def check_furniture(name: str, library: str | os.PathLike[str] | None) -> None:
         raise GridError(f"furniture names must be non-empty strings, got {name!r}")
     if library is not None and not Path(library).is_dir():
         raise GridError(f"library folder {str(library)!r} does not exist (furniture {name!r})")
-    xml = resolve_name(name)
+    xml = resolve_name(name, library)
     try:
         if furniture_path(xml, library) is None and not is_procedural_name(xml):
             raise UnknownFurnitureError(xml, default_library_names())

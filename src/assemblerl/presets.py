@@ -16,7 +16,9 @@ leave room for a few wasted steps.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -98,9 +100,12 @@ SHORT_NAMES: dict[str, str] = {
 """Short name (as in the paper's tables) -> XML name."""
 
 
-def resolve_name(name: str) -> str:
+def resolve_name(name: str, library: str | os.PathLike[str] | None = None) -> str:
     """XML name of a short paper name (``"lack"`` -> ``"table_lack_0825"``); other names
-    are returned unchanged."""
+    are returned unchanged, and so is a short name that ``library`` holds as
+    ``NAME.xml`` (a file of one's own is not hidden by the paper's name)."""
+    if library is not None and (Path(library) / f"{name}.xml").is_file():
+        return name
     return SHORT_NAMES.get(name, name)
 
 

@@ -243,8 +243,9 @@ class AssemblyEnv(gym.Env):
         if isinstance(furniture, Furniture):
             base = furniture
         else:
-            name = resolve_name(str(furniture))
-            base = load_furniture(name, resolve_library(library), sites_per_part)
+            folder = resolve_library(library)
+            name = resolve_name(str(furniture), folder)
+            base = load_furniture(name, folder, sites_per_part)
         overrides = {"n_points": n_points, "n_th": n_th, "d_th": d_th, "max_steps": max_steps}
         self.preset = (
             preset_for(base, **overrides) if preset is None else with_overrides(preset, **overrides)

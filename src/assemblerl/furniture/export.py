@@ -20,7 +20,12 @@ from xml.etree import ElementTree as ET
 
 import numpy as np
 
-from assemblerl.files import check_output_file, check_output_folder
+from assemblerl.files import (
+    check_output_file,
+    check_output_folder,
+    folders_to_make,
+    remove_folders,
+)
 from assemblerl.furniture.model import Furniture
 from assemblerl.geometry.transforms import matrix_to_quat_wxyz
 
@@ -104,16 +109,23 @@ def export_mjcf(furniture: Furniture, out_dir: str | Path) -> Path:
     out_dir = check_output_folder(out_dir)
     stem = _safe(furniture.name)
     check_output_file(out_dir / f"{stem}.xml")
+    made = folders_to_make(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files = mesh_file_names(furniture)
-    staging = Path(tempfile.mkdtemp(prefix=f".{stem}.", suffix=".tmp", dir=out_dir))
+    installed = False
     try:
-        (staging / "meshes").mkdir()
-        for part, file in zip(furniture.parts, files, strict=True):
-            part.mesh.export(staging / "meshes" / file, file_type="stl")
-        tree = mjcf_tree(furniture, stem, files)
-        tree.write(staging / "model.xml", encoding="utf-8", xml_declaration=True)
-        _install(staging, out_dir, stem)
+        staging = Path(tempfile.mkdtemp(prefix=f".{stem}.", suffix=".tmp", dir=out_dir))
+        try:
+            (staging / "meshes").mkdir()
+            for part, file in zip(furniture.parts, files, strict=True):
+                part.mesh.export(staging / "meshes" / file, file_type="stl")
+            tree = mjcf_tree(furniture, stem, files)
+            tree.write(staging / "model.xml", encoding="utf-8", xml_declaration=True)
+            _install(staging, out_dir, stem)
+            installed = True
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        if not installed:  # the folders this call made, if they are empty again
+            remove_folders(made)
     return out_dir / f"{stem}.xml"

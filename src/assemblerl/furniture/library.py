@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from assemblerl.errors import AssemblerlError, UnknownFurnitureError
+from assemblerl.errors import AssemblerlError, FurnitureFormatError, UnknownFurnitureError
 from assemblerl.furniture import procedural
 from assemblerl.furniture.mjcf import DEFAULT_SITES_PER_PART, load_mjcf
 from assemblerl.furniture.model import Furniture
@@ -42,24 +42,38 @@ def list_furniture(library: str | Path | None = None) -> list[str]:
     """
     if library is None:
         return procedural.default_library_names()
+    folder = _folder(library)
+    return sorted(p.stem for p in folder.glob("*.xml") if p.is_file())
+
+
+def _folder(library: str | Path) -> Path:
     folder = Path(library)
     if not folder.exists():
         raise LibraryFolderError(folder, "does not exist")
     if not folder.is_dir():
         raise LibraryFolderError(folder, "is a file, not a folder")
-    return sorted(p.stem for p in folder.glob("*.xml") if p.is_file())
+    return folder
 
 
 def furniture_path(name: str, library: str | Path | None) -> Path | None:
     """The XML file of ``name``; None for a procedural name (``proc_<family>_s<seed>``)
     that ``library`` does not hold as ``NAME.xml`` (or without a library): the built-in
     generator makes it, so a folder (or the ``ASSEMBLERL_LIBRARY`` variable) never hides
-    the embedded default, and an exported, edited copy in the folder still wins."""
-    if name.endswith(".xml") and Path(name).is_file():
-        return Path(name)
+    the embedded default, and an exported, edited copy in the folder still wins.
+
+    :raises FurnitureFormatError: a name ending in ``.xml`` (a path, never a library
+        name) that is no file.
+    :raises LibraryFolderError: a ``library`` that does not exist or is not a folder
+        (for a procedural name too: a mistyped folder is not passed over silently).
+    :raises UnknownFurnitureError: a name the folder does not hold, listing its names."""
+    if name.endswith(".xml"):
+        path = Path(name)
+        if path.is_file():
+            return path
+        raise FurnitureFormatError(path, "is a folder" if path.is_dir() else "file not found")
     if library is None:
         return None
-    path = Path(library) / f"{name}.xml"
+    path = _folder(library) / f"{name}.xml"
     if not path.is_file():
         if procedural.is_procedural_name(name):
             return None

@@ -25,6 +25,7 @@ surface (marked fake). A part with more *real* sites than ``sites_per_part`` is 
 
 from __future__ import annotations
 
+import re
 import zlib
 from pathlib import Path
 from xml.etree import ElementTree as ET
@@ -110,6 +111,8 @@ def _local_pose(path: Path, element: ET.Element, degrees: bool) -> np.ndarray:
 
 
 def _parse(path: Path) -> ET.Element:
+    if path.is_dir():
+        raise FurnitureFormatError(path, "is a folder, not an XML file")
     if not path.is_file():
         raise FurnitureFormatError(path, "file not found")
     try:
@@ -133,13 +136,17 @@ class _MeshAssets:
         self.base = (path.parent / meshdir).resolve()
         self.entries: dict[str, tuple[Path, np.ndarray]] = {}
         self.cache: dict[str, trimesh.Trimesh] = {}
-        for mesh in root.iter("mesh"):
+        # the assets' meshes only: a <default><mesh scale=...> is a class default (not
+        # applied here, MuJoCo's files in this format do not use it)
+        for mesh in (m for asset in root.iter("asset") for m in asset.iter("mesh")):
             file = mesh.get("file")
             if not file:
                 raise FurnitureFormatError(
                     path, f"<mesh name={mesh.get('name')!r}> has no file attribute"
                 )
             name = mesh.get("name") or Path(file).stem
+            if name in self.entries:  # MuJoCo refuses repeated names; the last one won
+                raise FurnitureFormatError(path, f"<mesh name={name!r}> is declared twice")
             scale = _floats(path, mesh, "scale", (1, 3))
             scale = np.ones(3) if scale is None else np.broadcast_to(scale, (3,)).astype(float)
             self.entries[name] = (self.base / file, scale)
@@ -257,8 +264,9 @@ def distractor_sites(
         chosen.append(candidates[idx])
         dist = np.minimum(dist, np.linalg.norm(candidates - candidates[idx], axis=1))
     rot = real[0].pose[:3, :3] if real else np.eye(3)
-    # a dash-free stand-in group, so an exported file reads back (see _check_site_name)
-    group = real[0].group if real else f"{part_name.replace('-', '_')}-any"
+    # a stand-in group of name characters only (no '-' or ','), so an exported file
+    # reads back (see _check_site_name)
+    group = real[0].group if real else f"{re.sub(r'[^A-Za-z0-9_]', '_', part_name)}-any"
     return [
         Site(f"{group},conn_site_fake_gen{k + 1}", make_pose(p, rot), group, (), True)
         for k, p in enumerate(chosen[:count])
@@ -278,6 +286,10 @@ def _body_sites(path: Path, body: ET.Element, degrees: bool) -> tuple[list[Site]
             raise FurnitureFormatError(
                 path, f"<site name={name!r}> of body {body.get('name')!r}: {exc}"
             ) from None
+        if any(s.name == name for s in real + fake):
+            raise FurnitureFormatError(
+                path, f"<site name={name!r}> appears twice in body {body.get('name')!r}"
+            )
         (fake if is_fake else real).append(Site(name, pose, group, angles, is_fake))
     return real, fake
 
@@ -298,6 +310,10 @@ def load_mjcf(
     :raises FurnitureValueError: for ``sites_per_part`` below 1.
     """
     path = Path(path)
+    if isinstance(sites_per_part, bool) or not isinstance(sites_per_part, (int, np.integer)):
+        raise FurnitureValueError(
+            f"{path}: sites_per_part must be an integer, got {sites_per_part!r}"
+        )
     if sites_per_part < 1:
         raise FurnitureValueError(f"{path}: sites_per_part={sites_per_part}, needs at least 1")
     root = _parse(path)

@@ -45,7 +45,9 @@ _QUARTER = (0.0, 90.0, 180.0, 270.0)
 _HALF = (0.0, 180.0)
 _CORNERS = ((-1, -1), (1, -1), (1, 1), (-1, 1))  # counter-clockwise, seen from above
 _N_CANDIDATES = 128  # surface points considered for fake sites
-_NAME = re.compile(r"^proc_(?P<family>[a-z]+)_s(?P<seed>\d+)$")
+# ASCII digits, no leading zero, nothing after (``$`` would also take a final newline):
+# one spelling per furniture, the one its name and its exported XML carry
+_NAME = re.compile(r"proc_(?P<family>[a-z]+)_s(?P<seed>0|[1-9][0-9]*)")
 
 
 # --------------------------------------------------------------------------- helpers
@@ -365,7 +367,7 @@ def furniture_name(family: str, seed: int) -> str:
 
 def is_procedural_name(name: str) -> bool:
     """True for a name ``proc_<family>_s<seed>`` of a known family."""
-    match = _NAME.match(name)
+    match = _NAME.fullmatch(name)
     return bool(match) and match["family"] in FAMILIES
 
 
@@ -374,7 +376,7 @@ def from_name(name: str, sites_per_part: int = DEFAULT_SITES_PER_PART) -> Furnit
 
     :raises UnknownFurnitureError: if ``name`` is not of that form with a known family.
     """
-    match = _NAME.match(name)
+    match = _NAME.fullmatch(name)
     if not match or match["family"] not in FAMILIES:
         raise UnknownFurnitureError(name, list(default_library_names()))
     return generate(match["family"], int(match["seed"]), sites_per_part)
