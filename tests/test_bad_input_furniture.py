@@ -509,3 +509,20 @@ def test_a_failed_export_removes_the_folders_it_made(tmp_path, monkeypatch):
     with pytest.raises(OSError, match="disk full"):
         export_mjcf(generate("table", 0), tmp_path / "new" / "a" / "b")
     assert _files(tmp_path) == []
+
+
+@pytest.mark.parametrize(
+    ("attrs", "needle"),
+    [('xyaxes="1 0 0 0 1 0"', "xyaxes=: not supported"), ('euler="0 0 90"', "both quat and euler")],
+)
+def test_orientations_that_are_not_read_are_errors(library, attrs, needle):
+    tag = _body_tag(library, "leg1")
+    _edit(library, tag, tag[:-1] + f" {attrs}>")
+    with pytest.raises(FurnitureFormatError, match=needle):
+        load_mjcf(library / f"{NAME}.xml")
+
+
+def test_another_euler_sequence_is_an_error(library):
+    _edit(library, "<asset>", '<compiler eulerseq="zyx" />\n  <asset>')
+    with pytest.raises(FurnitureFormatError, match="eulerseq='zyx'"):
+        load_mjcf(library / f"{NAME}.xml")

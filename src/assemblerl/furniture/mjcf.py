@@ -9,7 +9,9 @@ What is read (MuJoCo semantics, nothing special-cased for the shipped files):
   the mesh along that axis, as in MuJoCo; an odd number of negative scales also reverses
   the triangles' winding, so their normals still point outwards;
 - every ``<body>`` (nested bodies compose their parent's pose) is a part; its ``pos``/``quat``
-  (``w x y z``; ``euler`` and ``axisangle`` also accepted) is the part's target pose;
+  (``w x y z``; ``euler``, in MuJoCo's default ``eulerseq="xyz"``, and ``axisangle`` also
+  accepted, one of them per element) is the part's target pose; ``xyaxes``, ``zaxis`` and
+  another ``eulerseq`` are errors (not read, they would misplace the part);
 - a body's geometry is the union of its ``mesh`` geoms placed by the geom's pose; a body
   with no mesh geom falls back to its visible primitive geoms (box, sphere, cylinder, capsule);
 - a body's connection sites are its ``<site>`` children whose name contains ``conn_site``,
@@ -73,6 +75,14 @@ def _floats(
 def _local_pose(path: Path, element: ET.Element, degrees: bool) -> np.ndarray:
     """Pose of an MJCF element (body, geom, site) in its parent frame."""
     where = f"<{element.tag} name={element.get('name')!r}>"
+    unread = [a for a in ("xyaxes", "zaxis") if element.get(a) is not None]
+    if unread:  # MuJoCo's other orientation forms: read as no rotation, they would misplace
+        raise FurnitureFormatError(
+            path, f"{where} {unread[0]}=: not supported (use quat, euler or axisangle)"
+        )
+    given = [a for a in ("quat", "euler", "axisangle") if element.get(a) is not None]
+    if len(given) > 1:  # MuJoCo refuses it too
+        raise FurnitureFormatError(path, f"{where} has both {given[0]} and {given[1]}")
     pos = _floats(path, element, "pos", (3,))
     rot = None
     quat = _floats(path, element, "quat", (4,))
@@ -324,6 +334,11 @@ def load_mjcf(
             path, f"<compiler angle={angle!r}>: MuJoCo reads 'degree' or 'radian'"
         )
     degrees = angle == "degree"
+    eulerseq = compiler.get("eulerseq", "xyz") if compiler is not None else "xyz"
+    if eulerseq != "xyz":  # euler is read as MuJoCo's default, intrinsic x, y, z
+        raise FurnitureFormatError(
+            path, f"<compiler eulerseq={eulerseq!r}>: only 'xyz' (MuJoCo's default) is read"
+        )
     assets = _MeshAssets(path, root)
     name = root.get("model") or path.stem
     parts: list[Part] = []
