@@ -46,3 +46,30 @@ def test_render_and_export(tmp_path):
     assert result.exit_code == 0, result.output
     result = runner.invoke(app, ["library", "list", "--library", str(tmp_path)])
     assert "proc_chair_s0" in result.output
+
+
+def _exits_2(args: list[str], needle: str) -> None:
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2, result.output
+    assert isinstance(result.exception, SystemExit), result.exception  # no traceback
+    assert result.output.startswith("error: ") and needle in result.output, result.output
+
+
+def test_seeds_out_of_range_are_refused_before_any_work(tmp_path):
+    bad = "must be a whole number in 0..4294967295"
+    out = tmp_path / "runs"
+    _exits_2(["train", "--seed", str(2**40), "--steps", "1", "--out", str(out)], bad)
+    _exits_2(["train", "--seed", "-1", "--steps", "1", "--out", str(out)], bad)
+    assert not out.exists()  # no run directory left behind
+    _exits_2(["evaluate", str(tmp_path), "--seed", "-1"], f"--seed {bad}")
+    _exits_2(["audit", "proc_table_s0", "--seed", "-1", "--orders", "1"], f"--seed {bad}")
+    pretrain = ["encoder", "pretrain", "--out", str(tmp_path / "e" / "w.pt"), "--seed", "-1"]
+    _exits_2(pretrain, bad)
+    assert not (tmp_path / "e").exists()
+
+
+def test_train_into_a_file_is_refused(tmp_path):
+    afile = tmp_path / "f"
+    afile.write_text("keep")
+    _exits_2(["train", "--steps", "1", "--out", str(afile)], "is a file, not a folder")
+    assert afile.read_text() == "keep"

@@ -18,7 +18,7 @@ from rich.table import Table
 
 from assemblerl.cli_console import OptionalInt, OptionalNames, OptionalPath, console
 from assemblerl.cli_console import fail as _fail
-from assemblerl.errors import ArgumentError, AssemblerlError
+from assemblerl.errors import ArgumentError, AssemblerlError, seed_problem
 from assemblerl.furniture.procedural import DEFAULT_FURNITURE
 
 STEP_COLUMNS = (
@@ -85,6 +85,8 @@ def audit_command(
         for number, label in counts:
             if number < 1:
                 raise ArgumentError(f"{label} must be >= 1, got {number}")
+        if seed_problem("--seed", seed):
+            raise ArgumentError(seed_problem("--seed", seed))
         for r in rewards:
             for mode in modes:
                 check_names(r, mode, "descriptor", "fixed")

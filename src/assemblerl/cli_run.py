@@ -16,7 +16,7 @@ from assemblerl.cli_console import (
     console,
 )
 from assemblerl.cli_console import fail as _fail
-from assemblerl.errors import AssemblerlError
+from assemblerl.errors import AssemblerlError, seed_problem
 from assemblerl.furniture.procedural import DEFAULT_FURNITURE
 
 _NOT_SETTINGS = ("out", "resume", "config_file", "overrides")
@@ -158,6 +158,8 @@ def evaluate_command(
     try:
         if episodes < 1:  # before the model is loaded (evaluate_policy checks it too)
             raise EvaluationError(f"--episodes must be >= 1, got {episodes}")
+        if seed_problem("--seed", seed):
+            raise EvaluationError(seed_problem("--seed", seed))
         config = TrainConfig.load(run_dir / CONFIG_FILE)
         policy = load_model(run_dir / model, masked=config.masked)
         env = make_env_fn(config)()

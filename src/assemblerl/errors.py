@@ -42,6 +42,18 @@ class ArgumentError(AssemblerlError, ValueError):
     outside what it accepts, e.g. an unknown reward, registration mode or encoder."""
 
 
+MAX_SEED = 2**32 - 1
+"""The largest seed numpy's legacy seeding and Gymnasium's ``reset(seed=)`` take."""
+
+
+def seed_problem(label: str, seed: object) -> str | None:
+    """Why ``seed`` (named ``label`` in the message) is no seed, or None: a whole number
+    in 0 .. :data:`MAX_SEED`."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        return f"{label} must be a whole number in 0..{MAX_SEED}, got {seed!r}"
+    return None
+
+
 class InvalidActionError(AssemblerlError, ValueError):
     """An action index or tuple outside the action space (not to be confused with an
     action that is in the space but invalid in the current state, which is an outcome)."""

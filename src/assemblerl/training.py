@@ -46,9 +46,9 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 from assemblerl.env.assembly_env import AssemblyEnv
-from assemblerl.errors import AssemblerlError
+from assemblerl.errors import AssemblerlError, seed_problem
 from assemblerl.evaluation import EpisodeResult, run_episode
-from assemblerl.files import atomic_path
+from assemblerl.files import atomic_path, check_output_folder
 from assemblerl.furniture.procedural import DEFAULT_FURNITURE
 from assemblerl.plugins import spec_basename
 from assemblerl.policy import policy_kwargs
@@ -192,6 +192,9 @@ class TrainConfig:
                 f"batch_size ({self.batch_size}) and n_steps * n_envs "
                 f"({self.n_steps * self.n_envs}) must be >= 2"
             )
+        problem = seed_problem("seed", self.seed)
+        if problem:  # before anything is written (numpy and Gymnasium refuse it later)
+            raise TrainConfigError(problem)
         bounds = {
             "learning_rate": self.learning_rate > 0,
             "gamma": 0 < self.gamma <= 1,
@@ -592,6 +595,7 @@ def train(
     :class:`RunDirectoryError` (the run name leaves out most fields, so two configs can
     share a name: give them different ``out`` folders)."""
     run_dir = Path(run_dir) if run_dir is not None else Path(out) / config.run_name()
+    check_output_folder(run_dir)  # OutputPathError if it or a parent is a file
     if (run_dir / CONFIG_FILE).exists():
         saved = TrainConfig.load(run_dir / CONFIG_FILE)
         if saved != config:

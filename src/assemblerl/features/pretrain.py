@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
-from assemblerl.errors import AssemblerlError
+from assemblerl.errors import AssemblerlError, seed_problem
 from assemblerl.features.encoders import NORMALIZATIONS, normalize_cloud
 from assemblerl.features.pointnet2 import PointNet2, save_encoder_weights
 from assemblerl.features.shapes import (
@@ -119,6 +119,8 @@ class PretrainConfig:
         for name in ("n_points", "n_train", "n_val", "epochs", "batch_size", "n_bn"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if seed_problem("seed", self.seed):
+            raise ValueError(seed_problem("seed", self.seed))
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if not self.lr > 0.0:

@@ -357,7 +357,8 @@ def load_mjcf(
                 path,
                 f"part {body_name!r} has {len(real)} real connection sites, more than "
                 f"sites_per_part={sites_per_part}; load it with sites_per_part={len(real)} "
-                f"(CLI: --sites-per-part {len(real)})",
+                f"(CLI: --sites-per-part {len(real)}; "
+                f"train: --set 'env_kwargs={{\"sites_per_part\": {len(real)}}}')",
             )
         sites = (real + fake)[:sites_per_part]
         sites += distractor_sites(name, body_name, mesh, real, sites_per_part - len(sites))

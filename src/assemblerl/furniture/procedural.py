@@ -172,7 +172,8 @@ class _Builder:
                 raise FurnitureValueError(
                     f"{self.name}: part {name!r} has {len(real)} real sites, more than "
                     f"sites_per_part={sites_per_part}; use sites_per_part >= {most} "
-                    f"(CLI: --sites-per-part {most})"
+                    f"(CLI: --sites-per-part {most}; "
+                    f"train: --set 'env_kwargs={{\"sites_per_part\": {most}}}')"
                 )
             fakes = _fake_sites(mesh, real, sites_per_part - len(real), len(real) + 1)
             parts.append(Part(name, mesh, self.poses[name], (*real, *fakes)))
