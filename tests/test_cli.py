@@ -73,3 +73,9 @@ def test_train_into_a_file_is_refused(tmp_path):
     afile.write_text("keep")
     _exits_2(["train", "--steps", "1", "--out", str(afile)], "is a file, not a folder")
     assert afile.read_text() == "keep"
+
+
+def test_train_a_paper_name_without_its_folder_says_which_option(tmp_path, monkeypatch):
+    monkeypatch.delenv("ASSEMBLERL_LIBRARY", raising=False)
+    _exits_2(["train", "lack", "--steps", "1", "--out", str(tmp_path / "r")], "--library")
+    assert not (tmp_path / "r").exists()

@@ -69,6 +69,8 @@ def train_command(
     ] = None,
 ) -> None:
     """Train a policy with PPO; writes a run directory (config, metrics, models, logs)."""
+    from assemblerl.env.assembly_env import resolve_library
+    from assemblerl.experiments import check_furniture
     from assemblerl.training import TrainConfig, train
     from assemblerl.training import resume as resume_run
 
@@ -94,6 +96,7 @@ def train_command(
                     f"--config gives every setting; change them with --set, not {given}"
                 )
             config = TrainConfig.load(config_file).with_overrides(overrides or [])
+            check_furniture(config.furniture, resolve_library(config.library))
             run_dir = train(config, out)
         else:
             config = TrainConfig(
@@ -111,6 +114,8 @@ def train_command(
                 eval_every=eval_every,
                 stop_when_solved=stop_when_solved,
             ).with_overrides(overrides or [])
+            # a paper name without its folder says which option gives it, as audit does
+            check_furniture(config.furniture, resolve_library(config.library))
             run_dir = train(config, out)
     except (AssemblerlError, ValueError, FileNotFoundError) as exc:
         _fail(exc)
