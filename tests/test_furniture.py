@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 
 import numpy as np
@@ -35,7 +36,7 @@ def test_every_ikea_file_loads():
             furniture = load_mjcf(IKEA / f"{name}.xml")
         except FurnitureFormatError as exc:
             assert "sites_per_part=" in str(exc)  # says how to raise the limit
-            too_many[name] = int(str(exc).rsplit("--sites-per-part ", 1)[1].rstrip(")"))
+            too_many[name] = int(re.search(r"--sites-per-part (\d+)", str(exc))[1])
             furniture = load_mjcf(IKEA / f"{name}.xml", sites_per_part=too_many[name])
         assert all(len(p.sites) == furniture.sites_per_part for p in furniture.parts)
         for part in furniture.parts:
