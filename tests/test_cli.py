@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 from typer.testing import CliRunner
 
 from assemblerl.cli import app
@@ -79,3 +80,10 @@ def test_train_a_paper_name_without_its_folder_says_which_option(tmp_path, monke
     monkeypatch.delenv("ASSEMBLERL_LIBRARY", raising=False)
     _exits_2(["train", "lack", "--steps", "1", "--out", str(tmp_path / "r")], "--library")
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("n", ["0", "-10"])
+def test_train_n_points_below_one_names_the_setting(tmp_path, n):
+    _exits_2(
+        ["train", "--n-points", n, "--steps", "1", "--out", str(tmp_path)], "n_points must be >= 1"
+    )

@@ -192,6 +192,8 @@ class TrainConfig:
                 f"batch_size ({self.batch_size}) and n_steps * n_envs "
                 f"({self.n_steps * self.n_envs}) must be >= 2"
             )
+        if self.n_points is not None and self.n_points < 1:
+            raise TrainConfigError(f"n_points must be >= 1 (or unset), got {self.n_points}")
         problem = seed_problem("seed", self.seed)
         if problem:  # before anything is written (numpy and Gymnasium refuse it later)
             raise TrainConfigError(problem)
