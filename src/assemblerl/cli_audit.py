@@ -85,8 +85,9 @@ def audit_command(
         for number, label in counts:
             if number < 1:
                 raise ArgumentError(f"{label} must be >= 1, got {number}")
-        if seed_problem("--seed", seed):
-            raise ArgumentError(seed_problem("--seed", seed))
+        problem = seed_problem("--seed", seed)
+        if problem:
+            raise ArgumentError(problem)
         for r in rewards:
             for mode in modes:
                 check_names(r, mode, "descriptor", "fixed")

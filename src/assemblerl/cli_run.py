@@ -96,8 +96,6 @@ def train_command(
                     f"--config gives every setting; change them with --set, not {given}"
                 )
             config = TrainConfig.load(config_file).with_overrides(overrides or [])
-            check_furniture(config.furniture, resolve_library(config.library))
-            run_dir = train(config, out)
         else:
             config = TrainConfig(
                 furniture=furniture,
@@ -114,6 +112,7 @@ def train_command(
                 eval_every=eval_every,
                 stop_when_solved=stop_when_solved,
             ).with_overrides(overrides or [])
+        if resume is None:
             # a paper name without its folder says which option gives it, as audit does
             check_furniture(config.furniture, resolve_library(config.library))
             run_dir = train(config, out)
@@ -163,8 +162,9 @@ def evaluate_command(
     try:
         if episodes < 1:  # before the model is loaded (evaluate_policy checks it too)
             raise EvaluationError(f"--episodes must be >= 1, got {episodes}")
-        if seed_problem("--seed", seed):
-            raise EvaluationError(seed_problem("--seed", seed))
+        problem = seed_problem("--seed", seed)
+        if problem:
+            raise EvaluationError(problem)
         config = TrainConfig.load(run_dir / CONFIG_FILE)
         policy = load_model(run_dir / model, masked=config.masked)
         env = make_env_fn(config)()

@@ -119,8 +119,9 @@ class PretrainConfig:
         for name in ("n_points", "n_train", "n_val", "epochs", "batch_size", "n_bn"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if seed_problem("seed", self.seed):
-            raise ValueError(seed_problem("seed", self.seed))
+        problem = seed_problem("seed", self.seed)
+        if problem:
+            raise ValueError(problem)
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if not self.lr > 0.0:
