@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 from dataclasses import asdict
 
 import pytest
@@ -15,6 +16,7 @@ from assemblerl.experiments import (
     _one_thread_per_worker,
     make_grid,
     parse_tables,
+    ray_address_problem,
     run_grid,
 )
 from assemblerl.report import write_report
@@ -115,6 +117,13 @@ def test_make_grid_rejects_bad_inputs(kwargs, message):
         (CELLS, BASE, {"workers": 0}, GridError, "workers must be .* got 0"),
         (CELLS, BASE, {"workers": -1}, GridError, "workers must be .* got -1"),
         (CELLS, BASE, {"address": "auto"}, GridError, "ray backend"),
+        (
+            CELLS,
+            BASE,
+            {"backend": "ray", "address": "127.0.0.1:1"},
+            GridError,
+            "cannot reach the Ray cluster at '127.0.0.1:1'",
+        ),
         ([], BASE, {}, GridError, "no cells"),
         ([Cell("nosuch", "assemblerl", 0)], BASE, {}, UnknownFurnitureError, "'nosuch'"),
         ([Cell("lack", "assemblerl", 0)], BASE, {}, GridError, "'lack' is one of the paper's"),
@@ -138,6 +147,18 @@ def test_run_grid_checks_its_inputs_before_writing(
     with pytest.raises(error, match=message):
         run_grid(cells, grid, base, **kwargs)
     assert not grid.exists()
+
+
+def test_ray_address_problem_names_unreachable_addresses():
+    with socket.create_server(("127.0.0.1", 0)) as server:
+        port = server.getsockname()[1]
+        assert ray_address_problem(f"127.0.0.1:{port}") is None
+        assert ray_address_problem(f"ray://127.0.0.1:{port}") is None
+    problem = ray_address_problem(f"ray://127.0.0.1:{port}")  # closed now
+    assert problem is not None and f"'ray://127.0.0.1:{port}'" in problem
+    assert ray_address_problem("nohost.invalid:6379", timeout=1) is not None
+    for left_to_ray in ("auto", "local", "127.0.0.1", "host:port"):
+        assert ray_address_problem(left_to_ray) is None
 
 
 def test_run_grid_refuses_folders_in_the_way(tmp_path):

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import numbers
 import os
+import socket
 from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
@@ -295,11 +296,15 @@ def run_grid(
     grid_dir = Path(grid_dir)
     check_cells(cells, grid_dir, base)
     record = grid_record(grid_dir / GRID_FILE, base, cells)
-    grid_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(grid_dir / GRID_FILE, json.dumps(record, indent=2))
     base_dict = asdict(base)
     if backend == "ray":
-        return _run_ray(cells, str(grid_dir), base_dict, address, workers)
+        # connected before anything is written: a cluster that cannot be reached leaves
+        # the grid directory as it was
+        with _ray_session(address, workers) as ray:
+            _write_record(grid_dir, record)
+            task = ray.remote(num_cpus=1)(run_cell)
+            return ray.get([task.remote(c, str(grid_dir), base_dict) for c in cells])
+    _write_record(grid_dir, record)
     n = workers if workers is not None else (os.cpu_count() or 1)
     if n == 1:
         return [run_cell(c, str(grid_dir), base_dict) for c in cells]
@@ -327,26 +332,50 @@ def _one_thread_per_worker() -> Iterator[None]:
         del os.environ["OMP_NUM_THREADS"]
 
 
-def _run_ray(
-    cells: Sequence[Cell],
-    grid_dir: str,
-    base: dict[str, Any],
-    address: str | None,
-    workers: int | None,
-) -> list[CellResult]:
+def _write_record(grid_dir: Path, record: dict[str, Any]) -> None:
+    grid_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(grid_dir / GRID_FILE, json.dumps(record, indent=2))
+
+
+def ray_address_problem(address: str, timeout: float = 5.0) -> str | None:
+    """Why ``address`` (``host:port`` or ``ray://host:port``) is not a Ray cluster to
+    connect to: no TCP connection within ``timeout`` s. Ray itself retries such an
+    address for minutes, or reports a missing authentication token, before it fails.
+    None for a reachable address and for the forms Ray resolves itself (``auto``)."""
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit():
+        return None  # "auto", "local" or a form only Ray knows: Ray's own message
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            return None
+    except OSError as exc:
+        return f"cannot reach the Ray cluster at {address!r}: {exc}"
+
+
+@contextmanager
+def _ray_session(address: str | None, workers: int | None) -> Iterator[Any]:
+    """The ``ray`` module, connected to the cluster at ``address`` (None: a local Ray
+    instance with ``workers`` CPUs) unless Ray is already initialised, and shut down
+    after if it was connected here. :class:`GridError` naming an address that cannot be
+    reached."""
     import ray
 
     started = not ray.is_initialized()
     if started:
         if address:
-            ray.init(address=address, log_to_driver=False)
+            problem = ray_address_problem(address)
+            if problem:
+                raise GridError(problem)
+            try:
+                ray.init(address=address, log_to_driver=False)
+            except ConnectionError as exc:
+                raise GridError(f"Ray cluster at {address!r}: {exc}") from exc
         else:
             ray.init(
                 num_cpus=workers or os.cpu_count(), include_dashboard=False, log_to_driver=False
             )
     try:
-        task = ray.remote(num_cpus=1)(run_cell)
-        return ray.get([task.remote(c, grid_dir, base) for c in cells])
+        yield ray
     finally:
         if started:
             ray.shutdown()
