@@ -118,6 +118,14 @@ def test_rigid_fit_rejects_bad_shapes() -> None:
         rigid_fit(np.zeros((5, 3)), np.zeros((5, 3)), -np.ones(5))
 
 
+def test_transform_points_rejects_bad_shapes() -> None:
+    with pytest.raises(ValueError, match=r"points must have shape \(n, 3\), got \(5, 2\)"):
+        transform_points(np.eye(4), np.zeros((5, 2)))
+    for pose in (np.eye(4)[:3], np.eye(4)[..., None], np.eye(3)):
+        with pytest.raises(ValueError, match=r"pose must have shape \(4, 4\)"):
+            transform_points(pose, np.zeros((5, 3)))
+
+
 # ----------------------------------------------------------------------------- icp
 
 

@@ -65,6 +65,9 @@ def transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     points = np.asarray(points, dtype=float)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (n, 3), got {points.shape}")
+    pose = np.asarray(pose, dtype=float)
+    if pose.shape != (4, 4):  # a (3, 4) or (4, 4, 1) pose would broadcast or slice silently
+        raise ValueError(f"pose must have shape (4, 4), got {pose.shape}")
     return points @ pose[:3, :3].T + pose[:3, 3]
 
 
