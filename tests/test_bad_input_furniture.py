@@ -4,6 +4,7 @@ commands: a typed error naming the file, element or value; exit code 2 with a on
 
 from __future__ import annotations
 
+import re
 import shutil
 import warnings
 from pathlib import Path
@@ -14,7 +15,12 @@ import pytest
 from typer.testing import CliRunner
 
 from assemblerl.cli import app
-from assemblerl.errors import AssemblerlError, FurnitureFormatError, UnknownFurnitureError
+from assemblerl.errors import (
+    AssemblerlError,
+    FurnitureFormatError,
+    FurnitureScaleWarning,
+    UnknownFurnitureError,
+)
 from assemblerl.files import OutputPathError
 from assemblerl.furniture.export import export_mjcf
 from assemblerl.furniture.library import LibraryFolderError, list_furniture, load_furniture
@@ -186,6 +192,40 @@ def test_zero_mesh_scale_is_rejected_naming_file_mesh_and_body(library):
     message = str(info.value)
     assert "<mesh name='top'>" in message and "top.stl" in message and "body 'top'" in message
     _fails(["library", "show", NAME, "--library", str(library), "--no-count"], "scale='0 0 0'")
+
+
+@pytest.mark.parametrize("factor", [1000.0, 100.0, 0.01])
+def test_a_furniture_in_other_units_loads_with_a_scale_warning(library, factor):
+    """The whole file in millimetres, centimetres (or metres read as hectometres):
+    meshes and every pose scaled."""
+    xml = library / f"{NAME}.xml"
+    metres = load_mjcf(xml)
+    text = xml.read_text().replace('scale="1 1 1"', f'scale="{factor:g} {factor:g} {factor:g}"')
+    text = re.sub(
+        r' pos="([^"]+)"',
+        lambda m: ' pos="' + " ".join(repr(float(v) * factor) for v in m[1].split()) + '"',
+        text,
+    )
+    xml.write_text(text)
+    with pytest.warns(FurnitureScaleWarning) as record:
+        furniture = load_mjcf(xml)
+    assert furniture.n_parts == metres.n_parts and len(record) == 1
+    span = factor * np.linalg.norm(metres.assembled_mesh().extents)
+    message = str(record[0].message)
+    assert message.startswith(f"{xml}: the assembled furniture spans {span:.3g} m"), message
+    assert "d_th" in message and "<mesh scale=...>" in message
+    with warnings.catch_warnings():  # as outside the tests (pyproject makes it an error)
+        warnings.simplefilter("default", FurnitureScaleWarning)
+        args = ["library", "show", NAME, "--library", str(library), "--no-count"]
+        result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert result.output.startswith(f"warning: {message}\n"), result.output  # one line
+
+
+def test_a_furniture_in_metres_loads_without_a_warning(exported):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_mjcf(exported / f"{NAME}.xml")
 
 
 def test_degenerate_stl_is_rejected_naming_file_mesh_and_body(library):

@@ -11,7 +11,7 @@ from rich.table import Table
 
 from assemblerl.cli_assemble import assemble_command
 from assemblerl.cli_audit import audit_command
-from assemblerl.cli_console import OptionalPath, console
+from assemblerl.cli_console import OptionalPath, console, show_warnings_as_lines
 from assemblerl.cli_console import fail as _fail
 from assemblerl.cli_encoder import encoder_app
 from assemblerl.cli_run import (
@@ -34,6 +34,13 @@ library_app = typer.Typer(
     no_args_is_help=True,
 )
 app.add_typer(library_app, name="library")
+
+
+@app.callback()
+def _main() -> None:
+    """Learn to assemble furniture from their point clouds (AssembleRL)."""
+    show_warnings_as_lines()
+
 
 LibraryOpt = Annotated[
     OptionalPath,

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import NoReturn, Optional
 
 import typer
 from rich.console import Console
 from rich.markup import escape
+
+from assemblerl.errors import FurnitureScaleWarning
 
 console = Console(width=110)
 
@@ -24,3 +27,22 @@ def fail(exc: Exception | str) -> NoReturn:
     message is text, not rich markup), and exit with code 2."""
     console.print(f"[red]error:[/red] {escape(str(exc))}", soft_wrap=True)
     raise typer.Exit(2)
+
+
+_PYTHON_SHOWWARNING = warnings.showwarning
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """assemblerl's warnings about the user's input as one ``warning: <message>`` line
+    (Python's format adds the package's source line, which is not the user's); others
+    as Python shows them."""
+    if issubclass(category, FurnitureScaleWarning):
+        console.print(f"[yellow]warning:[/yellow] {escape(str(message))}", soft_wrap=True)
+    else:
+        _PYTHON_SHOWWARNING(message, category, filename, lineno, file, line)
+
+
+def show_warnings_as_lines() -> None:
+    """Route :func:`warnings.showwarning` through :func:`_show_warning` (the CLI's
+    callback does it before every command)."""
+    warnings.showwarning = _show_warning

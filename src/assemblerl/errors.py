@@ -7,6 +7,12 @@ class AssemblerlError(Exception):
     """Base class of all errors raised by assemblerl."""
 
 
+class FurnitureScaleWarning(UserWarning):
+    """A loaded furniture whose size is implausible in metres (the unit every distance
+    of the rewards, such as ``d_th`` = 1.5 cm, is given in): most likely meshes and poses
+    in millimetres or centimetres. Names the file and the size."""
+
+
 class FurnitureFormatError(AssemblerlError, ValueError):
     """A furniture file (XML or mesh) is malformed, incomplete or inconsistent.
 

@@ -23,11 +23,16 @@ What is read (MuJoCo semantics, nothing special-cased for the shipped files):
 
 Parts with fewer sites than ``sites_per_part`` get deterministic distractor sites on their
 surface (marked fake). A part with more *real* sites than ``sites_per_part`` is an error.
+
+A furniture whose assembled bounding box has a diagonal outside :data:`PLAUSIBLE_SPAN`
+metres loads with a :class:`~assemblerl.errors.FurnitureScaleWarning` (the 46 shipped
+files span 0.39-1.05 m; a file in millimetres spans hundreds of units).
 """
 
 from __future__ import annotations
 
 import re
+import warnings
 import zlib
 from pathlib import Path
 from xml.etree import ElementTree as ET
@@ -35,7 +40,7 @@ from xml.etree import ElementTree as ET
 import numpy as np
 import trimesh
 
-from assemblerl.errors import FurnitureFormatError
+from assemblerl.errors import FurnitureFormatError, FurnitureScaleWarning
 from assemblerl.furniture.model import (
     Furniture,
     FurnitureValueError,
@@ -44,10 +49,17 @@ from assemblerl.furniture.model import (
     largest_part,
     parse_site_name,
 )
-from assemblerl.geometry.transforms import euler_xyz_to_matrix, make_pose, quat_wxyz_to_matrix
+from assemblerl.geometry.transforms import (
+    euler_xyz_to_matrix,
+    make_pose,
+    quat_wxyz_to_matrix,
+    transform_points,
+)
 
 DEFAULT_SITES_PER_PART = 6
 _PRIMITIVES = ("box", "sphere", "cylinder", "capsule", "ellipsoid")
+PLAUSIBLE_SPAN = (0.05, 20.0)
+"""Diagonals (m) of an assembled furniture's bounding box that load without a warning."""
 
 
 def _floats(
@@ -378,4 +390,25 @@ def load_mjcf(
             furniture = furniture.with_seed(seed)
         except (KeyError, ValueError) as exc:
             raise FurnitureFormatError(path, str(exc)) from None
+    _warn_if_implausible_size(path, furniture)
     return furniture
+
+
+def _warn_if_implausible_size(path: Path, furniture: Furniture) -> None:
+    """:class:`FurnitureScaleWarning` when the assembled furniture does not span
+    :data:`PLAUSIBLE_SPAN` metres: the rewards' distances are metres, so a file in
+    millimetres would load and train with every point counted as misplaced."""
+    vertices = np.concatenate(
+        [transform_points(part.target_pose, part.mesh.vertices) for part in furniture.parts]
+    )
+    span = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+    low, high = PLAUSIBLE_SPAN
+    if not low <= span <= high:
+        warnings.warn(
+            f"{path}: the assembled furniture spans {span:.3g} m (bounding-box diagonal), "
+            f"outside the {low:g}-{high:g} m of real furniture; distances such as d_th "
+            "(1.5 cm) are metres: are its meshes and poses in other units? (<mesh scale=...> "
+            "converts a mesh's units)",
+            FurnitureScaleWarning,
+            stacklevel=3,
+        )
