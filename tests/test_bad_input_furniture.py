@@ -27,7 +27,7 @@ from assemblerl.furniture.library import LibraryFolderError, list_furniture, loa
 from assemblerl.furniture.mjcf import load_mjcf
 from assemblerl.furniture.model import Furniture, FurnitureValueError, InvalidSeedError
 from assemblerl.furniture.procedural import generate
-from conftest import PAPER, needs_shared
+from conftest import IKEA, PAPER, needs_shared
 
 runner = CliRunner()
 NAME = "proc_table_s0"  # top + leg1..leg4
@@ -393,6 +393,46 @@ def test_export_over_a_folder_named_like_the_xml_writes_nothing(tmp_path):
     with pytest.raises(OutputPathError, match="is a folder"):
         export_mjcf(generate("table", 0), tmp_path)
     assert _files(tmp_path) == [f"{NAME}.xml"]
+
+
+def _contents(folder: Path) -> dict[str, bytes]:
+    return {str(f.relative_to(folder)): f.read_bytes() for f in folder.rglob("*") if f.is_file()}
+
+
+def test_export_replaces_no_file_it_did_not_write(library):
+    """An XML without the export's mark (an original, here the exported copy with its
+    mark removed) or a mesh folder without an exported XML beside it stays as it was."""
+    xml = _edit(library, "<!-- written by assemblerl export -->", "<!-- by hand -->")
+    before = _contents(library)
+    with pytest.raises(OutputPathError, match="was not written by assemblerl export") as info:
+        export_mjcf(generate("table", 0), library)
+    assert info.value.path == str(xml)
+    _fails(["export", NAME, "--out", str(library)], str(xml), "move it away")
+    # its own source: exporting a furniture into the folder it was read from
+    _fails(["export", NAME, "--library", str(library), "--out", str(library)], str(xml))
+    xml.unlink()
+    with pytest.raises(OutputPathError, match=f"exists without an exported {NAME}.xml"):
+        export_mjcf(generate("table", 0), library)
+    del before[xml.name]
+    assert _contents(library) == before
+
+
+@needs_shared
+def test_export_onto_an_ikea_original_leaves_it_alone(tmp_path):
+    for f in (IKEA / "table_lack_0825").iterdir():
+        (tmp_path / "table_lack_0825").mkdir(exist_ok=True)
+        shutil.copy(f, tmp_path / "table_lack_0825" / f.name)
+    shutil.copy(IKEA / "table_lack_0825.xml", tmp_path)
+    before = _contents(tmp_path)
+    _fails(["export", "table_lack_0825", "--library", str(tmp_path), "--out", str(tmp_path)])
+    assert _contents(tmp_path) == before
+
+
+def test_export_replaces_an_earlier_export(exported, tmp_path):
+    shutil.copytree(exported, tmp_path / "out")
+    (tmp_path / "out" / NAME / "stray.stl").write_text("an earlier export's folder")
+    export_mjcf(generate("table", 0), tmp_path / "out")
+    assert _contents(tmp_path / "out") == _contents(exported)
 
 
 # --- 8. library folders ------------------------------------------------------------------

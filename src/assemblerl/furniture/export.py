@@ -21,6 +21,7 @@ from xml.etree import ElementTree as ET
 import numpy as np
 
 from assemblerl.files import (
+    OutputPathError,
     check_output_file,
     check_output_folder,
     folders_to_make,
@@ -30,6 +31,8 @@ from assemblerl.furniture.model import Furniture
 from assemblerl.geometry.transforms import matrix_to_quat_wxyz
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.-]+")
+EXPORT_MARK = "written by assemblerl export"
+"""The comment that opens every exported XML: only a file with it is replaced."""
 _REAL_RGBA = "0.9019 0.0980 0.2941 0.3"
 _FAKE_RGBA = "0.2 0.2 0.9 0.3"
 
@@ -66,6 +69,7 @@ def mesh_file_names(furniture: Furniture) -> list[str]:
 def mjcf_tree(furniture: Furniture, mesh_dir: str, files: list[str]) -> ET.ElementTree:
     """The XML document, with mesh files at ``<mesh_dir>/<file>`` relative to the XML."""
     root = ET.Element("mujoco", model=furniture.name)
+    root.append(ET.Comment(f" {EXPORT_MARK} "))
     asset = ET.SubElement(root, "asset")
     for part, file in zip(furniture.parts, files, strict=True):
         ET.SubElement(asset, "mesh", name=part.name, file=f"{mesh_dir}/{file}", scale="1 1 1")
@@ -85,6 +89,29 @@ def mjcf_tree(furniture: Furniture, mesh_dir: str, files: list[str]) -> ET.Eleme
     return tree
 
 
+def _check_replaceable(out_dir: Path, stem: str) -> None:
+    """:class:`OutputPathError` when ``<stem>.xml`` or the mesh folder ``<stem>/`` exists
+    in ``out_dir`` and is not an earlier export: an original file (the very file the
+    furniture was read from, say, when ``out_dir`` is its library) and its meshes would be
+    replaced by the export, which has other mesh files and generated distractor sites."""
+    xml, meshes = out_dir / f"{stem}.xml", out_dir / stem
+    if xml.is_file():
+        with xml.open("rb") as f:
+            exported = EXPORT_MARK.encode() in f.read(4096)
+        if not exported:
+            raise OutputPathError(
+                xml,
+                "exists and was not written by assemblerl export; exporting would replace "
+                f"it and its mesh folder {stem}/: export to another folder or move it away",
+            )
+    elif meshes.exists() or meshes.is_symlink():
+        raise OutputPathError(
+            meshes,
+            f"exists without an exported {stem}.xml beside it; exporting would replace it: "
+            "export to another folder or move it away",
+        )
+
+
 def _install(staging: Path, out_dir: Path, stem: str) -> None:
     """Move the staged mesh folder then the XML into place (each by an atomic rename)."""
     target = out_dir / stem
@@ -98,17 +125,20 @@ def export_mjcf(furniture: Furniture, out_dir: str | Path) -> Path:
     """Write ``<out_dir>/<name>.xml`` and its meshes ``<out_dir>/<name>/<part>.stl``.
 
     Everything is first written to a hidden temporary folder inside ``out_dir`` and then
-    renamed into place, replacing an earlier export of the same name; on error nothing is
-    left behind. File names are ``name`` with characters outside ``[A-Za-z0-9_.-]``
-    replaced by ``_`` (the XML keeps the exact names).
+    renamed into place, replacing an earlier export of the same name (an XML that opens
+    with :data:`EXPORT_MARK`), never another file; on error nothing is left behind. File
+    names are ``name`` with characters outside ``[A-Za-z0-9_.-]`` replaced by ``_`` (the
+    XML keeps the exact names).
 
     :returns: the path of the XML file.
     :raises OutputPathError: if ``out_dir`` is a file (or below one), or
-        ``<out_dir>/<name>.xml`` is a folder; checked before anything is written.
+        ``<out_dir>/<name>.xml`` is a folder, or it or the mesh folder ``<out_dir>/<name>``
+        exists and is not an earlier export; checked before anything is written.
     """
     out_dir = check_output_folder(out_dir)
     stem = _safe(furniture.name)
     check_output_file(out_dir / f"{stem}.xml")
+    _check_replaceable(out_dir, stem)
     made = folders_to_make(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files = mesh_file_names(furniture)
