@@ -32,6 +32,23 @@ def test_library_show_lack_gives_both_counts_from_the_paper_seed():
     assert "9,216 if each part may use its own seed symmetry" in result.output
 
 
+def test_library_show_stops_counting_at_its_limit():
+    result = runner.invoke(app, ["library", "show", "--count-limit", "0.000001"])
+    assert result.exit_code == 0, result.output
+    assert "combinatorial complexity: not counted, the search stopped at 1e-06 s (" in (
+        result.output
+    )
+    assert "--count-limit 0 lets it run to the end" in result.output
+    assert result.output.rstrip().endswith("all action sequences: 967,458,816")
+    result = runner.invoke(app, ["library", "show", "--count-limit", "0"])  # no limit
+    assert "576 / 967,458,816" in result.output
+    for bad in ("-1", "nan"):
+        result = runner.invoke(app, ["library", "show", "--count-limit", bad])
+        assert result.exit_code == 2 and "--count-limit must be a number of seconds >= 0" in (
+            result.output
+        )
+
+
 def test_unknown_name_exits_2():
     result = runner.invoke(app, ["library", "show", "nope"])
     assert result.exit_code == 2

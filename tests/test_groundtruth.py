@@ -123,6 +123,44 @@ def test_procedural_default_counts():
     assert result.total == 967_458_816
 
 
+class _Ticks:
+    """A clock that advances one second per reading, so a time limit of k seconds
+    stops the count at its k-th check, whatever the machine's speed."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def perf_counter(self) -> float:
+        self.now += 1.0
+        return self.now
+
+
+@pytest.mark.parametrize("method", ["fast", "states"])
+def test_a_time_limit_stops_the_count_at_any_of_its_checks(monkeypatch, method):
+    from assemblerl.complexity import CountTimeLimitError
+    from assemblerl.complexity import graph as graph_module
+
+    furniture = load_furniture()
+    truth = GroundTruth(furniture)
+    clock = _Ticks()
+    monkeypatch.setattr(graph_module, "time", clock)
+    result = count_correct_sequences(furniture, truth, method=method, time_limit=1e9)
+    assert result.correct == 576
+    readings = int(clock.now)  # the start, then one per check
+    assert readings > 20  # checked as the graph is built, its conflicts found, and counted
+    for limit in (1, readings // 2, readings - 2):
+        clock.now = 0.0
+        with pytest.raises(CountTimeLimitError, match=f"proc_table_s0: .* its {limit} s limit"):
+            count_correct_sequences(furniture, truth, method=method, time_limit=limit)
+        assert clock.now == limit + 2  # stopped at the first check past it
+    clock.now = 0.0
+    limit = readings - 1  # the last check is at exactly the limit: not past it
+    assert count_correct_sequences(furniture, truth, method=method, time_limit=limit).correct == 576
+    for bad in (0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="time_limit must be a number of seconds > 0"):
+            count_correct_sequences(furniture, truth, time_limit=bad)
+
+
 @needs_shared
 @pytest.mark.parametrize(
     ("name", "expected"), [("swivel_chair_0700", 1), ("chair_bernhard_0146", 2)]

@@ -99,6 +99,9 @@ def library_show(
     library: LibraryOpt = None,
     sites_per_part: SitesOpt = DEFAULT_SITES_PER_PART,
     count: Annotated[bool, typer.Option(help="Count correct sequences exhaustively.")] = True,
+    count_limit: Annotated[
+        float, typer.Option(help="Seconds the exhaustive count may take (0: no limit).")
+    ] = 120.0,
     seed: Annotated[
         str | None,
         typer.Option(
@@ -108,10 +111,14 @@ def library_show(
     ] = None,
 ) -> None:
     """Parts, sites per part, seed and combinatorial complexity of one furniture."""
-    from assemblerl.complexity import count_correct_sequences, n_sequences
+    import time
+
+    from assemblerl.complexity import CountTimeLimitError, count_correct_sequences, n_sequences
     from assemblerl.groundtruth import GroundTruth, GroundTruthConfig
     from assemblerl.presets import PAPER_PRESETS
 
+    if not count_limit >= 0:  # also NaN
+        _fail(f"--count-limit must be a number of seconds >= 0 (0: no limit), got {count_limit}")
     furniture = _load(name, library, sites_per_part)
     preset = PAPER_PRESETS.get(furniture.name)
     if seed is None and preset is not None:
@@ -146,11 +153,28 @@ def library_show(
     if count:
         # exhaustive: seconds on the paper's furniture, much longer on some others (a
         # part without real sites, placed by its distractors only): say so while it runs
-        with console.status("counting correct sequences exhaustively (--no-count skips it)"):
-            result = count_correct_sequences(furniture, truth)
-            loose = count_correct_sequences(
-                furniture, GroundTruth(furniture, GroundTruthConfig(symmetry="part"))
+        limit = count_limit or None
+        status = "counting correct sequences exhaustively (--no-count skips it"
+        status += f", --count-limit {count_limit:g} s)" if limit else ")"
+        start = time.perf_counter()
+        try:
+            with console.status(status):
+                result = count_correct_sequences(furniture, truth, time_limit=limit)
+                left = None if limit is None else max(limit - (time.perf_counter() - start), 1e-9)
+                loose = count_correct_sequences(
+                    furniture,
+                    GroundTruth(furniture, GroundTruthConfig(symmetry="part")),
+                    time_limit=left,
+                )
+        except CountTimeLimitError as exc:
+            console.print(
+                f"combinatorial complexity: not counted, the search stopped at {count_limit:g} "
+                f"s ({exc.nodes:,} placement nodes built, {exc.placements:,} placements "
+                f"tried); --count-limit 0 lets it run to the end\nall action sequences: "
+                f"{total:,}",
+                soft_wrap=True,
             )
+            return
         console.print(
             f"combinatorial complexity: {result.correct:,} / {total:,} correct sequences "
             f"(ratio {result.ratio:.3g})\n  {loose.correct:,} if each part may use its own "

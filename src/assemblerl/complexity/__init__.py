@@ -42,11 +42,13 @@ from assemblerl.complexity.counts import (
     count_correct_sequences,
     n_sequences,
 )
+from assemblerl.complexity.graph import CountTimeLimitError
 from assemblerl.complexity.rules import RULES, site_allowed
 
 __all__ = [
     "RULES",
     "Complexity",
+    "CountTimeLimitError",
     "SitePair",
     "correct_site_pairs",
     "count_correct_sequences",

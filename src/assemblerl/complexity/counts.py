@@ -71,6 +71,7 @@ def count_correct_sequences(
     assemblies: bool = False,
     seed_symmetry: str = "assembly",
     progress: int = 0,
+    time_limit: float | None = None,
 ) -> Complexity:
     """Count every action sequence that assembles ``furniture`` correctly under ``rule``
     (see the module docstring), from ``furniture.seed``.
@@ -87,9 +88,14 @@ def count_correct_sequences(
         given (its config decides).
     :param assemblies: also count distinct final assemblies (forces ``states``).
     :param progress: print search statistics to stderr every this many memo entries.
+    :param time_limit: seconds the search may take (``fast`` / ``states``; None: no
+        limit); past it the search stops with
+        :class:`~assemblerl.complexity.graph.CountTimeLimitError`.
     """
     if rule not in RULES:
         raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+    if time_limit is not None and not time_limit > 0:
+        raise ValueError(f"time_limit must be a number of seconds > 0, got {time_limit!r}")
     if truth is None and rule != "label":
         truth = GroundTruth(furniture, GroundTruthConfig(symmetry=seed_symmetry))
     if truth is not None and truth.furniture.seed != furniture.seed:
@@ -101,6 +107,7 @@ def count_correct_sequences(
         raise ValueError(f"method must be 'fast', 'states' or 'plain', got {method!r}")
     graph = PlacementGraph(furniture, truth, rule, interchangeable=interchangeable)
     graph.progress = progress
+    graph.time_limit = None if time_limit is None else float(time_limit)
     nodes, conflicts, groups, root = graph.prepare()
     symmetric = all(v in conflicts[u] for v in nodes for u in conflicts[v])
     if method == "fast" and symmetric and not assemblies:
@@ -147,6 +154,7 @@ def _union_over_symmetries(
     total, states = 0, 0
     needed = graph.n - 1
     for subset in range(1, graph.full + 1):
+        graph.check_time()
         mask = {v: int(graph.node_mask[v] & subset == subset) for v in nodes}
         if len({graph.node_part[v] for v in nodes if mask[v] and v != root}) < needed:
             continue  # some part has no placement correct under all of them

@@ -12,10 +12,24 @@ from contextlib import contextmanager
 import numpy as np
 
 from assemblerl.complexity.rules import site_allowed
+from assemblerl.errors import AssemblerlError
 from assemblerl.furniture.model import Furniture, Site
 from assemblerl.furniture.shape import PartCloud, centre_distance, mean_nn
 from assemblerl.geometry.transforms import invert_pose, transform_points
 from assemblerl.groundtruth import GroundTruth
+
+
+class CountTimeLimitError(AssemblerlError, RuntimeError):
+    """An exhaustive count stopped at its time limit: names the furniture, the limit and
+    how far the search got (placement nodes built, placements tried)."""
+
+    def __init__(self, furniture: str, limit: float, nodes: int, placements: int) -> None:
+        self.furniture, self.limit = furniture, limit
+        self.nodes, self.placements = nodes, placements
+        super().__init__(
+            f"{furniture}: the exhaustive count passed its {limit:g} s limit ({nodes:,} "
+            f"placement nodes built, {placements:,} placements tried)"
+        )
 
 
 class PlacementGraph:
@@ -57,6 +71,7 @@ class PlacementGraph:
         self.interchangeable = interchangeable
         self.progress = 0  # print search statistics every this many states (0: never)
         self._start = time.perf_counter()
+        self.time_limit: float | None = None  # seconds from the start (None: no limit)
         self.allowed = site_allowed(furniture, rule)
         n, s = furniture.n_parts, furniture.sites_per_part
         self.n, self.s = n, s
@@ -208,6 +223,7 @@ class PlacementGraph:
         out = self.children[node]
         if out is not None:
             return out
+        self.check_time()
         out = []
         p = self.node_part[node]
         world = self.pose_cache[self.node_key[node]][0]
@@ -290,6 +306,7 @@ class PlacementGraph:
             return self.node_index.get((perm[self.node_part[node]], self.node_key[node]), -1)
 
         for node in nodes:
+            self.check_time()
             other = image(node)
             if other not in conflicts or self.node_mask.get(other) != self.node_mask[node]:
                 return False
@@ -323,6 +340,7 @@ class PlacementGraph:
         conflicts: dict[int, set[int]] = {v: set() for v in nodes}
         if self.geometric:
             for v in nodes:
+                self.check_time()
                 if node_part[v] == seed:
                     continue
                 others = [u for o in same_class[node_part[v]] for u in by_part[o]]
@@ -346,6 +364,14 @@ class PlacementGraph:
             groups.append(g)
         root = self.node_index[(seed, self._pose(self.seed_world))]
         return nodes, conflicts, groups, root
+
+    def check_time(self) -> None:
+        """:class:`CountTimeLimitError` once ``time_limit`` seconds have passed since the
+        graph was made (the build and the counts call it as they go)."""
+        if self.time_limit is not None and time.perf_counter() - self._start > self.time_limit:
+            raise CountTimeLimitError(
+                self.furniture.name, self.time_limit, len(self.node_part), self.built
+            )
 
     def report(self, message: str) -> None:
         """Print search statistics to stderr (when ``progress`` is set)."""

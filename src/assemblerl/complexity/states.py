@@ -103,6 +103,7 @@ def state_count(  # noqa: C901 (one recursive kernel; its closures share the mem
                 used[p] &= ~(1 << k)
                 placed[q], used[q] = -1, 0
         memo[key] = total
+        graph.check_time()
         if graph.progress and len(memo) % graph.progress == 0:
             graph.report(f"{len(memo):,} states, {len(nodes):,} nodes")
         return total

@@ -85,6 +85,7 @@ def tree_count(  # noqa: C901 (one recursive kernel; its closures share the tabl
     occ_g = {c: 0 for c in cnodes}  # the node's own bit, in a general component
     n_c = n_g = 0
     for mem in members.values():
+        graph.check_time()
         if len(mem) == 1 and not cconf[mem[0]]:
             continue
         if all(
@@ -151,6 +152,7 @@ def tree_count(  # noqa: C901 (one recursive kernel; its closures share the tabl
                 grown = dict(table)
                 for mm, c in options:
                     child = subtree(c, mm, budget - 1)
+                    graph.check_time()
                     for (vec_a, zc_a, zg_a, ma), x in table.items():
                         size_a = size(vec_a) - 1
                         room = budget - 1 - size_a
