@@ -25,7 +25,7 @@ from assemblerl.files import OutputPathError
 from assemblerl.furniture.export import export_mjcf
 from assemblerl.furniture.library import LibraryFolderError, list_furniture, load_furniture
 from assemblerl.furniture.mjcf import load_mjcf
-from assemblerl.furniture.model import Furniture, FurnitureValueError, InvalidSeedError
+from assemblerl.furniture.model import Furniture, FurnitureValueError, InvalidSeedError, Part
 from assemblerl.furniture.procedural import generate
 from conftest import IKEA, PAPER, needs_shared
 
@@ -175,6 +175,21 @@ def test_model_duplicate_part_names_are_a_typed_value_error():
     parts = (table.parts[0], table.parts[1], table.parts[1])
     with pytest.raises(FurnitureValueError, match="duplicate part names: 'leg1'"):
         Furniture("dup", parts)
+
+
+def test_model_duplicate_site_names_on_a_part_are_a_typed_value_error():
+    leg = generate("table", 0).parts[1]
+    twin = (leg.sites[0], leg.sites[0], *leg.sites[2:])
+    with pytest.raises(FurnitureValueError, match="part 'leg1' has duplicate site names: "):
+        Part(leg.name, leg.mesh, leg.target_pose, twin)
+    Part(leg.name, leg.mesh, leg.target_pose, leg.sites)  # its own sites are fine
+
+
+def test_model_parts_without_sites_are_a_typed_value_error():
+    table = generate("table", 0)
+    bare = tuple(Part(p.name, p.mesh, p.target_pose, ()) for p in table.parts)
+    with pytest.raises(FurnitureValueError, match="no sites, so no part can be attached"):
+        Furniture("bare", bare)
 
 
 # --- 5. zero-area geometry ---------------------------------------------------------------

@@ -159,6 +159,14 @@ class Part:
             self, "target_pose", _frozen(self.target_pose, (4, 4), f"part {self.name!r} pose")
         )
         object.__setattr__(self, "sites", tuple(self.sites))
+        # the MJCF loader checks the same for its files; this covers parts built in code
+        # (an exported file with twin site names would not read back)
+        names = [s.name for s in self.sites]
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise FurnitureValueError(
+                f"part {self.name!r} has duplicate site names: {', '.join(map(repr, dup))}"
+            )
         mesh = self.mesh.copy()
         mesh.vertices.flags.writeable = False
         mesh.faces.flags.writeable = False
@@ -207,6 +215,10 @@ class Furniture:
                 f"furniture {self.name!r} has duplicate part names: {', '.join(map(repr, dup))}"
             )
         counts = {len(p.sites) for p in self.parts}
+        if counts == {0}:
+            raise FurnitureValueError(
+                f"furniture {self.name!r}: its parts have no sites, so no part can be attached"
+            )
         if len(counts) != 1:
             raise FurnitureValueError(
                 f"furniture {self.name!r}: every part needs the same number of sites, got "
