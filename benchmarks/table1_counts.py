@@ -26,10 +26,12 @@ seed ``9_part9`` the search does not finish in half an hour).
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
-from assemblerl.complexity import correct_site_pairs, count_correct_sequences
-from assemblerl.furniture.library import load_furniture
+from assemblerl.complexity import CountTimeLimitError, correct_site_pairs, count_correct_sequences
+from assemblerl.furniture.library import list_furniture, load_furniture
+from assemblerl.furniture.mjcf import DEFAULT_SITES_PER_PART
 from assemblerl.groundtruth import GroundTruth, GroundTruthConfig
 from assemblerl.presets import PAPER_PRESETS, resolve_name
 
@@ -52,6 +54,22 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("names", nargs="*", default=list(PAPER))
     parser.add_argument("--library", default="../shared/furniture/assemblerl")
+    parser.add_argument(
+        "--all", action="store_true", help="every furniture of --library in place of NAMES"
+    )
+    parser.add_argument(
+        "--sites-per-part",
+        type=int,
+        default=DEFAULT_SITES_PER_PART,
+        help="sites per part, distractors pad the real ones (IKEA originals: 10 fits all 35)",
+    )
+    parser.add_argument(
+        "--time-limit",
+        type=float,
+        default=0.0,
+        help="seconds the counts of one furniture may take (0: no limit); past it the "
+        "row says how far the search got",
+    )
     parser.add_argument("--explain", action="store_true", help="list distractor pairs")
     parser.add_argument("--no-assemblies", action="store_true")
     parser.add_argument(
@@ -64,35 +82,55 @@ def main() -> None:
         help="seed part: the paper preset's (default) or the largest by surface area",
     )
     args = parser.parse_args()
+    if not args.time_limit >= 0:
+        parser.error(f"--time-limit must be >= 0 seconds, got {args.time_limit}")
+    names = list_furniture(args.library) if args.all else args.names
     print(
         "| furniture | parts | paper correct / all | ours: assembly | part | real sites "
         "| label | assemblies | sym | pairs | all (Eq. 3) | seconds |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for given in args.names:
+    for given in names:
         # short paper names (lack) and paths work: the row and the paper's numbers go by
         # the XML name
-        furniture = load_furniture(resolve_name(given), args.library)
+        furniture = load_furniture(resolve_name(given), args.library, args.sites_per_part)
         name = furniture.name
         preset = PAPER_PRESETS.get(furniture.name)
         if args.seed_rule == "preset" and preset is not None and preset.seed_part is not None:
             furniture = furniture.with_seed(preset.seed_part)  # the paper's seed part
         start = time.perf_counter()
+        left = functools.partial(_seconds_left, args.time_limit, start)
         strict = GroundTruth(furniture, GroundTruthConfig(symmetry="assembly"))
         loose = GroundTruth(furniture, GroundTruthConfig(symmetry="part"))
-        main_count = count_correct_sequences(furniture, strict, progress=args.progress)
-        part = count_correct_sequences(furniture, loose)
-        real = count_correct_sequences(furniture, strict, rule="real-sites")
-        label = count_correct_sequences(furniture, rule="label")
-        assemblies = "-"
-        if not args.no_assemblies:
-            finals = count_correct_sequences(furniture, strict, method="states", assemblies=True)
-            assert finals.correct == main_count.correct
-            assemblies = f"{finals.assemblies:,}"
+        generated = any("_fake_gen" in site.name for part in furniture.parts for site in part.sites)
+        # the paper counted its own files' sites: no figure for distractors we generated
+        paper = PAPER.get(name) if not generated else None
+        n, correct, total = paper or (furniture.n_parts, "-", "-")
+        try:
+            main_count = count_correct_sequences(
+                furniture, strict, progress=args.progress, time_limit=left()
+            )
+            part = count_correct_sequences(furniture, loose, time_limit=left())
+            real = count_correct_sequences(furniture, strict, rule="real-sites", time_limit=left())
+            label = count_correct_sequences(furniture, rule="label", time_limit=left())
+            assemblies = "-"
+            if not args.no_assemblies:
+                finals = count_correct_sequences(
+                    furniture, strict, method="states", assemblies=True, time_limit=left()
+                )
+                assert finals.correct == main_count.correct
+                assemblies = f"{finals.assemblies:,}"
+        except CountTimeLimitError as exc:
+            print(
+                f"| {name} | {n} | {correct} / {total} | stopped at {args.time_limit:g} s: "
+                f"{exc.nodes:,} nodes, {exc.placements:,} placements | | | | | "
+                f"{len(strict.seed_symmetries)} | | | {time.perf_counter() - start:.0f} |",
+                flush=True,
+            )
+            continue
         pairs = correct_site_pairs(furniture, strict)
         n_real = sum(p.real for p in pairs)
         seconds = time.perf_counter() - start
-        n, correct, total = PAPER.get(name, (furniture.n_parts, "-", "-"))
         print(
             f"| {name} | {n} | {correct} / {total} | {main_count.correct:,} | {part.correct:,} "
             f"| {real.correct:,} | {label.correct:,} | {assemblies} "
@@ -102,6 +140,14 @@ def main() -> None:
         )
         if args.explain:
             _explain(furniture, pairs)
+
+
+def _seconds_left(limit: float, start: float) -> float | None:
+    """Seconds left of a furniture's limit from ``start`` (one deadline for all its
+    counts; None: no limit)."""
+    if not limit:
+        return None
+    return max(limit - (time.perf_counter() - start), 1e-9)
 
 
 def _explain(furniture, pairs) -> None:
