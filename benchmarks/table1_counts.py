@@ -20,7 +20,12 @@ counts of correct action sequences from the paper's seed part (its preset), see
 ``--no-assemblies`` skips the distinct-assembly count (a state search: minutes on Liden);
 ``--seed-rule area`` counts from the largest part instead of the preset's seed (Liden's
 row in the README: ``--seed-rule area --no-assemblies shelf_liden_0922``; from its preset
-seed ``9_part9`` the search does not finish in half an hour).
+seed ``9_part9`` the search does not finish in half an hour). ``--time-limit S`` gives
+each furniture S seconds for all its counts; a row past it says how far the search got.
+``--all`` counts every furniture of ``--library``, ``--sites-per-part`` pads with
+generated distractors (the IKEA originals: ``--library ../shared/furniture/ikea --all
+--sites-per-part 10 --time-limit 30 --no-assemblies``); a furniture with generated
+distractors gets no paper figure, which counted the paper's own files.
 """
 
 from __future__ import annotations

@@ -49,6 +49,24 @@ def test_library_show_stops_counting_at_its_limit():
         )
 
 
+def test_library_show_says_why_no_sequence_is_correct(tmp_path):
+    # a leg whose real site sits 5 cm off its axis: joined by it, the leg stands 5 cm
+    # beside every corner, so no sequence places every part (the IKEA original table_dockstra_0279
+    # gives the same line: its joins' errors add up to 14 mm at the base)
+    assert runner.invoke(app, ["export", "proc_table_s0", "--out", str(tmp_path)]).exit_code == 0
+    xml = tmp_path / "proc_table_s0.xml"
+    text = xml.read_text()
+    site = '<site name="leg-table,0,90,180,270,conn_site1" pos="0.0 0.0 0.217"'
+    assert site in text
+    xml.write_text(text.replace(site, site.replace("0.0 0.0 0.217", "0.05 0.0 0.217"), 1))
+    result = runner.invoke(app, ["library", "show", "proc_table_s0", "--library", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    assert "combinatorial complexity: 0 / 967,458,816 correct sequences" in result.output
+    assert "no sequence places every part within the ground truth's tolerance" in result.output
+    result = runner.invoke(app, ["library", "show"])  # a furniture that can be assembled
+    assert "no sequence places" not in result.output
+
+
 def test_unknown_name_exits_2():
     result = runner.invoke(app, ["library", "show", "nope"])
     assert result.exit_code == 2

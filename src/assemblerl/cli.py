@@ -180,6 +180,16 @@ def library_show(
             f"(ratio {result.ratio:.3g})\n  {loose.correct:,} if each part may use its own "
             "seed symmetry (the paper's counting convention)"
         )
+        if result.correct == 0:
+            # e.g. the IKEA original table_dockstra_0279: each real join is within a few mm
+            # at the target poses, but the errors add up along the chain (its base lands
+            # 14 mm off, beyond its 10 mm tolerance)
+            console.print(
+                "  no sequence places every part within the ground truth's tolerance: the "
+                "file's site frames do not rebuild its assembled poses closely enough "
+                "(errors add up along a chain of joins), so SR_a stays 0 on it",
+                soft_wrap=True,
+            )
     else:
         console.print(f"all action sequences: {total:,}")
 
