@@ -21,6 +21,9 @@ def test_library_show_default():
     result = runner.invoke(app, ["library", "show"])
     assert result.exit_code == 0, result.output
     assert "576 / 967,458,816" in result.output
+    assert "label check: the labelled sites place every part within tolerance (worst: " in (
+        result.output
+    )
 
 
 @needs_shared
@@ -63,6 +66,9 @@ def test_library_show_says_why_no_sequence_is_correct(tmp_path):
     assert result.exit_code == 0, result.output
     assert "combinatorial complexity: 0 / 967,458,816 correct sequences" in result.output
     assert "no sequence places every part within the ground truth's tolerance" in result.output
+    assert "label check: joining the labelled sites from the seed places leg1 where" in (
+        result.output
+    )
     result = runner.invoke(app, ["library", "show"])  # a furniture that can be assembled
     assert "no sequence places" not in result.output
 

@@ -116,6 +116,7 @@ def library_show(
     from assemblerl.complexity import CountTimeLimitError, count_correct_sequences, n_sequences
     from assemblerl.groundtruth import GroundTruth, GroundTruthConfig
     from assemblerl.presets import PAPER_PRESETS
+    from assemblerl.sitecheck import check_label_assembly
 
     if not count_limit >= 0:  # also NaN
         _fail(f"--count-limit must be a number of seconds >= 0 (0: no limit), got {count_limit}")
@@ -149,6 +150,7 @@ def library_show(
     console.print(
         f"seed part: {furniture.seed_part.name} (symmetries found: {len(truth.seed_symmetries)})"
     )
+    console.print(check_label_assembly(furniture, truth).summary(), soft_wrap=True)
     total = n_sequences(furniture.n_parts, furniture.sites_per_part)
     if count:
         # exhaustive: seconds on the paper's furniture, much longer on some others (a
