@@ -21,7 +21,9 @@ counts of correct action sequences from the paper's seed part (its preset), see
 ``--seed-rule area`` counts from the largest part instead of the preset's seed (Liden's
 row in the README: ``--seed-rule area --no-assemblies shelf_liden_0922``; from its preset
 seed ``9_part9`` the search does not finish in half an hour). ``--time-limit S`` gives
-each furniture S seconds for all its counts; a row past it says how far the search got.
+each count S seconds; a cell past it reads ``stopped (N nodes)``, the placement nodes
+built by then (the cheaper ``real sites`` and ``label`` counts often finish when the
+others do not).
 ``--all`` counts every furniture of ``--library``, ``--sites-per-part`` pads with
 generated distractors (the IKEA originals: ``--library ../shared/furniture/ikea --all
 --sites-per-part 10 --time-limit 30 --no-assemblies``); a furniture with generated
@@ -31,10 +33,14 @@ distractors gets no paper figure, which counted the paper's own files.
 from __future__ import annotations
 
 import argparse
-import functools
 import time
 
-from assemblerl.complexity import CountTimeLimitError, correct_site_pairs, count_correct_sequences
+from assemblerl.complexity import (
+    CountTimeLimitError,
+    correct_site_pairs,
+    count_correct_sequences,
+    n_sequences,
+)
 from assemblerl.furniture.library import list_furniture, load_furniture
 from assemblerl.furniture.mjcf import DEFAULT_SITES_PER_PART
 from assemblerl.groundtruth import GroundTruth, GroundTruthConfig
@@ -72,8 +78,8 @@ def main() -> None:
         "--time-limit",
         type=float,
         default=0.0,
-        help="seconds the counts of one furniture may take (0: no limit); past it the "
-        "row says how far the search got",
+        help="seconds each count may take (0: no limit); past it the cell says how far "
+        "the search got",
     )
     parser.add_argument("--explain", action="store_true", help="list distractor pairs")
     parser.add_argument("--no-assemblies", action="store_true")
@@ -104,55 +110,51 @@ def main() -> None:
         if args.seed_rule == "preset" and preset is not None and preset.seed_part is not None:
             furniture = furniture.with_seed(preset.seed_part)  # the paper's seed part
         start = time.perf_counter()
-        left = functools.partial(_seconds_left, args.time_limit, start)
+        limit = args.time_limit or None
         strict = GroundTruth(furniture, GroundTruthConfig(symmetry="assembly"))
         loose = GroundTruth(furniture, GroundTruthConfig(symmetry="part"))
         generated = any("_fake_gen" in site.name for part in furniture.parts for site in part.sites)
         # the paper counted its own files' sites: no figure for distractors we generated
         paper = PAPER.get(name) if not generated else None
         n, correct, total = paper or (furniture.n_parts, "-", "-")
-        try:
-            main_count = count_correct_sequences(
-                furniture, strict, progress=args.progress, time_limit=left()
+        main_count = _count(furniture, strict, progress=args.progress, time_limit=limit)
+        part = _count(furniture, loose, time_limit=limit)
+        real = _count(furniture, strict, rule="real-sites", time_limit=limit)
+        label = _count(furniture, None, rule="label", time_limit=limit)
+        assemblies = "-"
+        if not args.no_assemblies and isinstance(main_count, int):
+            finals = count_correct_sequences(
+                furniture, strict, method="states", assemblies=True, time_limit=limit
             )
-            part = count_correct_sequences(furniture, loose, time_limit=left())
-            real = count_correct_sequences(furniture, strict, rule="real-sites", time_limit=left())
-            label = count_correct_sequences(furniture, rule="label", time_limit=left())
-            assemblies = "-"
-            if not args.no_assemblies:
-                finals = count_correct_sequences(
-                    furniture, strict, method="states", assemblies=True, time_limit=left()
-                )
-                assert finals.correct == main_count.correct
-                assemblies = f"{finals.assemblies:,}"
-        except CountTimeLimitError as exc:
-            print(
-                f"| {name} | {n} | {correct} / {total} | stopped at {args.time_limit:g} s: "
-                f"{exc.nodes:,} nodes, {exc.placements:,} placements | | | | | "
-                f"{len(strict.seed_symmetries)} | | | {time.perf_counter() - start:.0f} |",
-                flush=True,
-            )
-            continue
+            assert finals.correct == main_count
+            assemblies = f"{finals.assemblies:,}"
         pairs = correct_site_pairs(furniture, strict)
         n_real = sum(p.real for p in pairs)
         seconds = time.perf_counter() - start
+        cells = " | ".join(_cell(c) for c in (main_count, part, real, label))
         print(
-            f"| {name} | {n} | {correct} / {total} | {main_count.correct:,} | {part.correct:,} "
-            f"| {real.correct:,} | {label.correct:,} | {assemblies} "
+            f"| {name} | {n} | {correct} / {total} | {cells} | {assemblies} "
             f"| {len(strict.seed_symmetries)} | {n_real} + {len(pairs) - n_real} "
-            f"| {main_count.total:.3g} | {seconds:.0f} |",
+            f"| {n_sequences(furniture.n_parts, furniture.sites_per_part):.3g} "
+            f"| {seconds:.0f} |",
             flush=True,
         )
         if args.explain:
             _explain(furniture, pairs)
 
 
-def _seconds_left(limit: float, start: float) -> float | None:
-    """Seconds left of a furniture's limit from ``start`` (one deadline for all its
-    counts; None: no limit)."""
-    if not limit:
-        return None
-    return max(limit - (time.perf_counter() - start), 1e-9)
+def _count(furniture, truth, **options) -> int | CountTimeLimitError:
+    """The number of correct sequences, or the error of a count stopped at its limit."""
+    try:
+        return count_correct_sequences(furniture, truth, **options).correct
+    except CountTimeLimitError as exc:
+        return exc
+
+
+def _cell(count: int | CountTimeLimitError) -> str:
+    if isinstance(count, CountTimeLimitError):
+        return f"stopped ({count.nodes:,} nodes)"
+    return f"{count:,}"
 
 
 def _explain(furniture, pairs) -> None:
