@@ -15,7 +15,7 @@ import argparse
 
 from assemblerl.furniture.library import list_furniture, load_furniture
 from assemblerl.furniture.mjcf import DEFAULT_SITES_PER_PART
-from assemblerl.presets import PAPER_PRESETS
+from assemblerl.presets import with_preset_seed
 from assemblerl.sitecheck import check_label_assembly
 
 
@@ -32,10 +32,7 @@ def main() -> None:
     passed = 0
     names = args.names or list_furniture(args.library)
     for name in names:
-        furniture = load_furniture(name, args.library, args.sites_per_part)
-        preset = PAPER_PRESETS.get(furniture.name)
-        if preset is not None and preset.seed_part is not None:
-            furniture = furniture.with_seed(preset.seed_part)
+        furniture = with_preset_seed(load_furniture(name, args.library, args.sites_per_part))
         check = check_label_assembly(furniture)
         passed += check.ok
         worst = check.worst

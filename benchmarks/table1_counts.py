@@ -26,7 +26,7 @@ built by then (the cheaper ``real sites`` and ``label`` counts often finish when
 others do not).
 ``--all`` counts every furniture of ``--library``, ``--sites-per-part`` pads with
 generated distractors (the IKEA originals: ``--library ../shared/furniture/ikea --all
---sites-per-part 10 --time-limit 30 --no-assemblies``); a furniture with generated
+--sites-per-part 10 --time-limit 20 --no-assemblies``); a furniture with generated
 distractors gets no paper figure, which counted the paper's own files.
 """
 
@@ -42,9 +42,9 @@ from assemblerl.complexity import (
     n_sequences,
 )
 from assemblerl.furniture.library import list_furniture, load_furniture
-from assemblerl.furniture.mjcf import DEFAULT_SITES_PER_PART
+from assemblerl.furniture.mjcf import DEFAULT_SITES_PER_PART, GENERATED_SITE
 from assemblerl.groundtruth import GroundTruth, GroundTruthConfig
-from assemblerl.presets import PAPER_PRESETS, resolve_name
+from assemblerl.presets import resolve_name, with_preset_seed
 
 PAPER = {  # name: (parts, correct, total) as printed in Table I of the paper
     "chair_agne_0007": (3, "2", "518 (sic; Eq. 3 gives 5184)"),
@@ -106,14 +106,13 @@ def main() -> None:
         # the XML name
         furniture = load_furniture(resolve_name(given), args.library, args.sites_per_part)
         name = furniture.name
-        preset = PAPER_PRESETS.get(furniture.name)
-        if args.seed_rule == "preset" and preset is not None and preset.seed_part is not None:
-            furniture = furniture.with_seed(preset.seed_part)  # the paper's seed part
+        if args.seed_rule == "preset":
+            furniture = with_preset_seed(furniture)  # the paper's seed part
         start = time.perf_counter()
         limit = args.time_limit or None
         strict = GroundTruth(furniture, GroundTruthConfig(symmetry="assembly"))
         loose = GroundTruth(furniture, GroundTruthConfig(symmetry="part"))
-        generated = any("_fake_gen" in site.name for part in furniture.parts for site in part.sites)
+        generated = any(GENERATED_SITE in s.name for part in furniture.parts for s in part.sites)
         # the paper counted its own files' sites: no figure for distractors we generated
         paper = PAPER.get(name) if not generated else None
         n, correct, total = paper or (furniture.n_parts, "-", "-")

@@ -10,7 +10,7 @@ import pytest
 from assemblerl.furniture.library import load_furniture
 from assemblerl.furniture.model import Furniture, Part
 from assemblerl.furniture.procedural import generate
-from assemblerl.presets import PAPER_PRESETS
+from assemblerl.presets import with_preset_seed
 from assemblerl.sitecheck import check_label_assembly
 from conftest import IKEA, PAPER, needs_shared
 
@@ -61,6 +61,15 @@ def test_a_part_without_a_labelled_site_is_unreached():
 
 
 @needs_shared
+def test_with_preset_seed_takes_the_paper_preset_seed_part():
+    liden = load_furniture("shelf_liden_0922", PAPER)
+    assert liden.seed_part.name == "11_part11"  # the largest part, the loader's default
+    assert with_preset_seed(liden).seed_part.name == "9_part9"  # the official code's seed
+    table = generate("table", 0)  # no preset: unchanged
+    assert with_preset_seed(table) is table
+
+
+@needs_shared
 @pytest.mark.parametrize(
     ("library", "sites", "name", "ok", "wrong", "unreached"),
     [
@@ -76,10 +85,7 @@ def test_a_part_without_a_labelled_site_is_unreached():
     ],
 )
 def test_shipped_files(library, sites, name, ok, wrong, unreached):
-    furniture = load_furniture(name, library, sites)
-    preset = PAPER_PRESETS.get(furniture.name)
-    if preset is not None and preset.seed_part is not None:
-        furniture = furniture.with_seed(preset.seed_part)
+    furniture = with_preset_seed(load_furniture(name, library, sites))
     check = check_label_assembly(furniture)
     assert check.ok is ok
     assert [s.part for s in check.steps if not s.correct] == wrong

@@ -109,6 +109,15 @@ def resolve_name(name: str, library: str | os.PathLike[str] | None = None) -> st
     return SHORT_NAMES.get(name, name)
 
 
+def with_preset_seed(furniture: Furniture) -> Furniture:
+    """``furniture`` seeded at its paper preset's seed part (unchanged for a furniture
+    without a preset, or a preset without a seed part)."""
+    preset = PAPER_PRESETS.get(furniture.name)
+    if preset is None or preset.seed_part is None:
+        return furniture
+    return furniture.with_seed(preset.seed_part)
+
+
 SPACING = 0.008
 """Surface per point of a derived preset is SPACING^2 (metres)."""
 

@@ -58,6 +58,8 @@ from assemblerl.geometry.transforms import (
 
 DEFAULT_SITES_PER_PART = 6
 _PRIMITIVES = ("box", "sphere", "cylinder", "capsule", "ellipsoid")
+GENERATED_SITE = "conn_site_fake_gen"
+"""Name stem of the distractor sites the loader generates (``<group>,conn_site_fake_genK``)."""
 PLAUSIBLE_SPAN = (0.05, 20.0)
 """Diagonals (m) of an assembled furniture's bounding box that load without a warning."""
 
@@ -290,7 +292,7 @@ def distractor_sites(
     # reads back (see _check_site_name)
     group = real[0].group if real else f"{re.sub(r'[^A-Za-z0-9_]', '_', part_name)}-any"
     return [
-        Site(f"{group},conn_site_fake_gen{k + 1}", make_pose(p, rot), group, (), True)
+        Site(f"{group},{GENERATED_SITE}{k + 1}", make_pose(p, rot), group, (), True)
         for k, p in enumerate(chosen[:count])
     ]
 

@@ -8,6 +8,8 @@ furniture. ``Site.pose`` maps the site frame to the part frame.
 from __future__ import annotations
 
 import operator
+from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -96,6 +98,13 @@ def parse_site_name(name: str) -> tuple[str, tuple[float, ...], bool]:
     return group, tuple(angles), "fake" in fields[-1]
 
 
+def _duplicates(names: Iterable[str]) -> str:
+    """The names that occur more than once, sorted and quoted (``"'a', 'b'"``); ``""``
+    for none."""
+    seen = Counter(names)
+    return ", ".join(repr(n) for n in sorted(n for n, c in seen.items() if c > 1))
+
+
 def reverse_group(group: str) -> str:
     """``"a-b"`` -> ``"b-a"`` (the group a matching site carries)."""
     head, _, tail = group.partition("-")
@@ -161,12 +170,9 @@ class Part:
         object.__setattr__(self, "sites", tuple(self.sites))
         # the MJCF loader checks the same for its files; this covers parts built in code
         # (an exported file with twin site names would not read back)
-        names = [s.name for s in self.sites]
-        if len(set(names)) != len(names):
-            dup = sorted({n for n in names if names.count(n) > 1})
-            raise FurnitureValueError(
-                f"part {self.name!r} has duplicate site names: {', '.join(map(repr, dup))}"
-            )
+        dup = _duplicates(s.name for s in self.sites)
+        if dup:
+            raise FurnitureValueError(f"part {self.name!r} has duplicate site names: {dup}")
         mesh = self.mesh.copy()
         mesh.vertices.flags.writeable = False
         mesh.faces.flags.writeable = False
@@ -208,12 +214,9 @@ class Furniture:
             raise FurnitureValueError(
                 f"furniture {self.name!r} needs at least 2 parts, has {len(self.parts)}"
             )
-        names = [p.name for p in self.parts]
-        if len(set(names)) != len(names):
-            dup = sorted({n for n in names if names.count(n) > 1})
-            raise FurnitureValueError(
-                f"furniture {self.name!r} has duplicate part names: {', '.join(map(repr, dup))}"
-            )
+        dup = _duplicates(p.name for p in self.parts)
+        if dup:
+            raise FurnitureValueError(f"furniture {self.name!r} has duplicate part names: {dup}")
         counts = {len(p.sites) for p in self.parts}
         if counts == {0}:
             raise FurnitureValueError(
