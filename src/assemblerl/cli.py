@@ -115,16 +115,15 @@ def library_show(
 
     from assemblerl.complexity import CountTimeLimitError, count_correct_sequences, n_sequences
     from assemblerl.groundtruth import GroundTruth, GroundTruthConfig
-    from assemblerl.presets import PAPER_PRESETS
+    from assemblerl.presets import with_preset_seed
     from assemblerl.sitecheck import check_label_assembly
 
     if not count_limit >= 0:  # also NaN
         _fail(f"--count-limit must be a number of seconds >= 0 (0: no limit), got {count_limit}")
     furniture = _load(name, library, sites_per_part)
-    preset = PAPER_PRESETS.get(furniture.name)
-    if seed is None and preset is not None:
-        seed = preset.seed_part
-    if seed is not None:
+    if seed is None:
+        furniture = with_preset_seed(furniture)
+    else:
         try:
             furniture = furniture.with_seed(_seed_value(seed))
         except AssemblerlError as exc:
