@@ -24,6 +24,8 @@ from assemblerl.geometry.transforms import (
     invert_pose,
     is_rigid,
     make_pose,
+    matrix_to_quat_wxyz,
+    quat_wxyz_to_matrix,
     random_pose,
     transform_points,
 )
@@ -116,6 +118,21 @@ def test_rigid_fit_rejects_bad_shapes() -> None:
         rigid_fit(np.zeros((5, 3)), np.zeros((5, 3)), np.ones(4))
     with pytest.raises(ValueError):
         rigid_fit(np.zeros((5, 3)), np.zeros((5, 3)), -np.ones(5))
+
+
+def test_quaternion_round_trip_and_bad_rotations() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        rot = random_pose(rng)[:3, :3]
+        quat = matrix_to_quat_wxyz(rot)
+        assert quat[0] >= 0 and np.isclose(np.linalg.norm(quat), 1.0)
+        np.testing.assert_allclose(quat_wxyz_to_matrix(quat), rot, atol=1e-12)
+    rot = random_pose(rng)[:3, :3]
+    for bad in (rot * 1.01, rot @ np.diag([1.0, 1.0, -1.0]), rot + 1e-3 * np.triu(np.ones(3))):
+        with pytest.raises(ValueError, match="not a proper rotation"):
+            matrix_to_quat_wxyz(bad)
+    with pytest.raises(ValueError, match="shape"):
+        matrix_to_quat_wxyz(np.eye(4))
 
 
 def test_transform_points_rejects_bad_shapes() -> None:

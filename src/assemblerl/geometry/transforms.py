@@ -28,9 +28,19 @@ def quat_wxyz_to_matrix(quat: np.ndarray) -> np.ndarray:
     return Rotation.from_quat([x, y, z, w]).as_matrix()
 
 
-def matrix_to_quat_wxyz(rot: np.ndarray) -> np.ndarray:
-    """Quaternion ``(w, x, y, z)`` with ``w >= 0`` of a (3, 3) rotation matrix."""
-    x, y, z, w = Rotation.from_matrix(np.asarray(rot, dtype=float)).as_quat()
+def matrix_to_quat_wxyz(rot: np.ndarray, atol: float = 1e-6) -> np.ndarray:
+    """Quaternion ``(w, x, y, z)`` with ``w >= 0`` of a (3, 3) rotation matrix.
+
+    :raises ValueError: unless ``rot`` is a proper rotation within ``atol`` (orthonormal,
+        det +1): scipy would silently return the quaternion of the nearest rotation, so
+        a sheared or mirrored matrix would be written out as a different pose.
+    """
+    mat = np.asarray(rot, dtype=float)
+    if mat.shape != (3, 3):
+        raise ValueError(f"rotation matrix must have shape (3, 3), got {mat.shape}")
+    if not is_rigid(make_pose(rot=mat), atol=atol):
+        raise ValueError(f"not a proper rotation matrix (orthonormal, det +1): {mat.tolist()}")
+    x, y, z, w = Rotation.from_matrix(mat).as_quat()
     q = np.array([w, x, y, z])
     return q if q[0] >= 0 else -q
 
