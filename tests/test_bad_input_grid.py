@@ -269,6 +269,18 @@ def test_benchmark_missing_library_and_out_in_the_way(tmp_path, monkeypatch):
     assert a_file.read_text() == "keep"
 
 
+def test_benchmark_refuses_a_folder_that_is_not_a_grid(tmp_path, monkeypatch):
+    monkeypatch.delenv("ASSEMBLERL_LIBRARY", raising=False)
+    folder = tmp_path / "papers"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("keep")
+    result = runner.invoke(
+        app, ["benchmark", "--furniture", "proc_table_s0", "--steps", "64", "--out", str(folder)]
+    )
+    _failed(result, str(folder), "holds no grid.json")
+    assert sorted(p.name for p in folder.iterdir()) == ["notes.txt"]
+
+
 # --------------------------------------------------------------------------- evaluate
 
 

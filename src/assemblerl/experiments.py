@@ -237,7 +237,8 @@ def check_cells(cells: Sequence[Cell], grid_dir: str | os.PathLike[str], base: T
         if run_dir in owners:
             raise GridError(f"cells {owners[run_dir]} and {cell} share the run directory {run_dir}")
         owners[run_dir] = cell
-    problem = folder_problem(Path(grid_dir), (GRID_FILE,))
+    grid_dir = Path(grid_dir)
+    problem = folder_problem(grid_dir, (GRID_FILE,))
     if problem:
         raise GridError(f"{problem} (the grid directory)")
     for run_dir, cell in owners.items():
@@ -257,6 +258,13 @@ def check_cells(cells: Sequence[Cell], grid_dir: str | os.PathLike[str], base: T
                     f"{run_dir}: cell {cell} was trained with other settings (differs in "
                     f"{differ}); give the grid another folder"
                 )
+    if grid_dir.is_dir() and not (grid_dir / GRID_FILE).exists() and any(grid_dir.iterdir()):
+        # every grid writes its grid.json before its first cell: a folder with files and
+        # none is not a grid to resume, and the runs would be scattered among its files
+        raise GridError(
+            f"{grid_dir}: not empty and holds no {GRID_FILE}, so it is not a grid directory "
+            "of `assemblerl benchmark`; give a new or empty folder (--out)"
+        )
 
 
 def grid_record(path: Path, base: TrainConfig, cells: Sequence[Cell]) -> dict[str, Any]:
