@@ -13,14 +13,19 @@ from assemblerl.errors import UnknownFurnitureError
 from assemblerl.experiments import (
     Cell,
     GridError,
-    _one_thread_per_worker,
     make_grid,
     parse_tables,
     ray_address_problem,
     run_grid,
 )
 from assemblerl.report import write_report
-from assemblerl.training import SUMMARY_KEYS, TrainConfig, read_metrics, run_finished
+from assemblerl.training import (
+    SUMMARY_KEYS,
+    TrainConfig,
+    one_thread_per_worker,
+    read_metrics,
+    run_finished,
+)
 
 BASE = TrainConfig(
     furniture="proc_stool_s1",
@@ -79,11 +84,11 @@ def test_unknown_backend(tmp_path):
 
 def test_workers_get_one_kdtree_thread_unless_set(monkeypatch):
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
-    with _one_thread_per_worker():
+    with one_thread_per_worker():
         assert os.environ["OMP_NUM_THREADS"] == "1"
     assert "OMP_NUM_THREADS" not in os.environ
     monkeypatch.setenv("OMP_NUM_THREADS", "2")
-    with _one_thread_per_worker():
+    with one_thread_per_worker():
         assert os.environ["OMP_NUM_THREADS"] == "2"
     assert os.environ["OMP_NUM_THREADS"] == "2"
 

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 from importlib import metadata
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +21,7 @@ from assemblerl.training import (
     RunDirectoryError,
     TrainConfig,
     TrainConfigError,
+    _vec_env,
     check_policy_fits,
     load_model,
     make_env_fn,
@@ -64,6 +67,23 @@ def test_run_directory_has_every_file(run_dir):
     assert record["packages"]["torch"] == metadata.version("torch")
     assert record["packages"]["stable-baselines3"] == metadata.version("stable-baselines3")
     assert record["torch_threads"] == TrainConfig().torch_threads and record["cpu"]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="reads /proc")
+def test_parallel_envs_run_one_kdtree_thread_each(monkeypatch):
+    """n_envs > 1: the env workers (spawned) get OMP_NUM_THREADS=1, as the grid's workers
+    do, unless it is set; the parent's environment is left as it was."""
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    vec = _vec_env(TrainConfig(**TINY, n_envs=2))
+    try:
+        assert "OMP_NUM_THREADS" not in os.environ
+        assert len(vec.reset()["action_mask"]) == 2
+        for process in vec.processes:
+            environ = Path(f"/proc/{process.pid}/environ").read_bytes().split(b"\0")
+            assert b"OMP_NUM_THREADS=1" in environ
+    finally:
+        vec.close()
 
 
 @pytest.mark.slow

@@ -38,6 +38,7 @@ from assemblerl.training import (
     TrainConfig,
     atomic_write_text,
     config_difference,
+    one_thread_per_worker,
     read_json,
     run_finished,
     train,
@@ -318,26 +319,11 @@ def run_grid(
         return [run_cell(c, str(grid_dir), base_dict) for c in cells]
     # spawn: torch and forked worker processes do not mix
     with (
-        _one_thread_per_worker(),
+        one_thread_per_worker(),
         ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn")) as pool,
     ):
         futures = [pool.submit(run_cell, c, str(grid_dir), base_dict) for c in cells]
         return [f.result() for f in futures]
-
-
-@contextmanager
-def _one_thread_per_worker() -> Iterator[None]:
-    """Spawned workers inherit ``OMP_NUM_THREADS=1`` unless the user set it: the KD-tree
-    queries (pykdtree, OpenMP) of n workers on n cores would otherwise run n x cores
-    spinning threads. Results do not depend on it; Ray does the same for its tasks."""
-    if "OMP_NUM_THREADS" in os.environ:
-        yield
-        return
-    os.environ["OMP_NUM_THREADS"] = "1"
-    try:
-        yield
-    finally:
-        del os.environ["OMP_NUM_THREADS"]
 
 
 def _write_record(grid_dir: Path, record: dict[str, Any]) -> None:

@@ -30,7 +30,8 @@ import os
 import time
 import types
 import typing
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -429,11 +430,37 @@ def check_policy_fits(policy: BaseAlgorithm, env: AssemblyEnv, path: Path) -> No
         )
 
 
+@contextmanager
+def one_thread_per_worker() -> Iterator[None]:
+    """Worker processes started within inherit ``OMP_NUM_THREADS=1`` unless the user set
+    it: the KD-tree queries (pykdtree, OpenMP) of n workers on n cores would otherwise run
+    n x cores spinning threads. Used for the grid's workers and for ``n_envs > 1``; the
+    KD-tree's answers do not depend on it; Ray does the same for its tasks."""
+    if "OMP_NUM_THREADS" in os.environ:
+        yield
+        return
+    os.environ["OMP_NUM_THREADS"] = "1"
+    try:
+        yield
+    finally:
+        del os.environ["OMP_NUM_THREADS"]
+
+
 def _vec_env(config: TrainConfig) -> Any:
-    cls = SubprocVecEnv if config.n_envs > 1 else DummyVecEnv
-    return make_vec_env(
-        make_env_fn(config), n_envs=config.n_envs, seed=config.seed, vec_env_cls=cls
-    )
+    if config.n_envs == 1:
+        return make_vec_env(
+            make_env_fn(config), n_envs=1, seed=config.seed, vec_env_cls=DummyVecEnv
+        )
+    # spawn: every worker takes the environment of the moment it starts (a forkserver
+    # would pass on the one of its own start), as the grid's workers do
+    with one_thread_per_worker():
+        return make_vec_env(
+            make_env_fn(config),
+            n_envs=config.n_envs,
+            seed=config.seed,
+            vec_env_cls=SubprocVecEnv,
+            vec_env_kwargs={"start_method": "spawn"},
+        )
 
 
 # --------------------------------------------------------------------------- callback
