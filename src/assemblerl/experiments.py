@@ -218,6 +218,7 @@ def check_cells(cells: Sequence[Cell], grid_dir: str | os.PathLike[str], base: T
     directory) that is in the way."""
     if not cells:
         raise GridError("the grid has no cells")
+    grid_dir = Path(grid_dir)
     checked: set[tuple[Any, ...]] = set()
     owners: dict[Path, Cell] = {}
     for cell in cells:
@@ -234,11 +235,10 @@ def check_cells(cells: Sequence[Cell], grid_dir: str | os.PathLike[str], base: T
         if key not in checked:
             check_furniture(args["furniture"], library)
             checked.add(key)
-        run_dir = Path(grid_dir) / config.run_name()
+        run_dir = grid_dir / config.run_name()
         if run_dir in owners:
             raise GridError(f"cells {owners[run_dir]} and {cell} share the run directory {run_dir}")
         owners[run_dir] = cell
-    grid_dir = Path(grid_dir)
     problem = folder_problem(grid_dir, (GRID_FILE,))
     if problem:
         raise GridError(f"{problem} (the grid directory)")

@@ -31,7 +31,7 @@ import time
 import types
 import typing
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -447,19 +447,16 @@ def one_thread_per_worker() -> Iterator[None]:
 
 
 def _vec_env(config: TrainConfig) -> Any:
-    if config.n_envs == 1:
-        return make_vec_env(
-            make_env_fn(config), n_envs=1, seed=config.seed, vec_env_cls=DummyVecEnv
-        )
+    parallel = config.n_envs > 1
     # spawn: every worker takes the environment of the moment it starts (a forkserver
     # would pass on the one of its own start), as the grid's workers do
-    with one_thread_per_worker():
+    with one_thread_per_worker() if parallel else nullcontext():
         return make_vec_env(
             make_env_fn(config),
             n_envs=config.n_envs,
             seed=config.seed,
-            vec_env_cls=SubprocVecEnv,
-            vec_env_kwargs={"start_method": "spawn"},
+            vec_env_cls=SubprocVecEnv if parallel else DummyVecEnv,
+            vec_env_kwargs={"start_method": "spawn"} if parallel else None,
         )
 
 
