@@ -13,6 +13,7 @@ from assemblerl.errors import UnknownFurnitureError
 from assemblerl.experiments import (
     Cell,
     GridError,
+    cell_pool,
     make_grid,
     parse_tables,
     ray_address_problem,
@@ -75,6 +76,12 @@ def test_local_and_ray_backends_agree_and_reruns_skip(tmp_path):
     assert "proc_stool_s1" in report and "assemblerl-plus" in report
     for name in ("results.csv", "curves.png", "rewards.png"):
         assert (tmp_path / "local" / name).stat().st_size > 0
+
+
+def test_local_pool_runs_each_cell_in_a_fresh_process():
+    with cell_pool(2) as pool:
+        pids = [f.result() for f in [pool.submit(os.getpid) for _ in range(4)]]
+    assert len(set(pids)) == 4 and os.getpid() not in pids
 
 
 def test_unknown_backend(tmp_path):

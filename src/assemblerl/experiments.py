@@ -317,13 +317,22 @@ def run_grid(
     n = workers if workers is not None else (os.cpu_count() or 1)
     if n == 1:
         return [run_cell(c, str(grid_dir), base_dict) for c in cells]
-    # spawn: torch and forked worker processes do not mix
-    with (
-        one_thread_per_worker(),
-        ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn")) as pool,
-    ):
+    with one_thread_per_worker(), cell_pool(n) as pool:
         futures = [pool.submit(run_cell, c, str(grid_dir), base_dict) for c in cells]
         return [f.result() for f in futures]
+
+
+def cell_pool(workers: int) -> ProcessPoolExecutor:
+    """The local backend's pool: ``workers`` spawned processes, a fresh one per task.
+
+    Spawned, since torch and forked worker processes do not mix. One process per cell
+    (``max_tasks_per_child=1``): a worker that ran cell after cell kept what the C heap
+    would not give back (6.2 GB each after 27 cells of 8192 steps, session 22), and a
+    fresh process starts every cell from the same state whatever ran before it; the
+    price is one interpreter start and import per cell."""
+    return ProcessPoolExecutor(
+        max_workers=workers, mp_context=get_context("spawn"), max_tasks_per_child=1
+    )
 
 
 def _write_record(grid_dir: Path, record: dict[str, Any]) -> None:
