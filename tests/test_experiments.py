@@ -13,10 +13,12 @@ from assemblerl.errors import UnknownFurnitureError
 from assemblerl.experiments import (
     Cell,
     GridError,
+    _ray_session,
     cell_pool,
     make_grid,
     parse_tables,
     ray_address_problem,
+    ray_task,
     run_grid,
 )
 from assemblerl.report import write_report
@@ -81,6 +83,14 @@ def test_local_and_ray_backends_agree_and_reruns_skip(tmp_path):
 def test_local_pool_runs_each_cell_in_a_fresh_process():
     with cell_pool(2) as pool:
         pids = [f.result() for f in [pool.submit(os.getpid) for _ in range(4)]]
+    assert len(set(pids)) == 4 and os.getpid() not in pids
+
+
+@pytest.mark.slow
+def test_ray_runs_each_cell_in_a_fresh_process():
+    with _ray_session(None, 2) as ray:
+        task = ray_task(ray, lambda: os.getpid())  # (a builtin is no Ray task)
+        pids = ray.get([task.remote() for _ in range(4)])
     assert len(set(pids)) == 4 and os.getpid() not in pids
 
 

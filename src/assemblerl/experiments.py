@@ -16,7 +16,7 @@ import json
 import numbers
 import os
 import socket
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
@@ -311,7 +311,7 @@ def run_grid(
         # the grid directory as it was
         with _ray_session(address, workers) as ray:
             _write_record(grid_dir, record)
-            task = ray.remote(num_cpus=1)(run_cell)
+            task = ray_task(ray, run_cell)
             return ray.get([task.remote(c, str(grid_dir), base_dict) for c in cells])
     _write_record(grid_dir, record)
     n = workers if workers is not None else (os.cpu_count() or 1)
@@ -333,6 +333,12 @@ def cell_pool(workers: int) -> ProcessPoolExecutor:
     return ProcessPoolExecutor(
         max_workers=workers, mp_context=get_context("spawn"), max_tasks_per_child=1
     )
+
+
+def ray_task(ray: Any, fn: Callable[..., Any]) -> Any:
+    """``fn`` as the Ray backend's task: one CPU, and a fresh worker process per call
+    (``max_calls=1``), for the reasons of :func:`cell_pool`."""
+    return ray.remote(num_cpus=1, max_calls=1)(fn)
 
 
 def _write_record(grid_dir: Path, record: dict[str, Any]) -> None:
