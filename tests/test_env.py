@@ -219,3 +219,57 @@ def test_paper_preset_applied():
     env = gym.make("assemblerl/Lack-v0", library=str(PAPER), n_points=2000).unwrapped
     assert env.furniture.seed_part.name == "4_part4" and env.preset.n_th == 10
     assert env.preset.max_steps == 10
+
+
+@pytest.mark.parametrize("registration", ["robust", "official"])
+def test_a_restored_episode_goes_on_as_the_recorded_one(registration):
+    """episode_record / restore_episode (JSON in between) on another env of the same
+    arguments, mid-episode: the same observation, then the same steps and the same next
+    episode (whose poses are drawn from the restored np_random). In official mode the
+    replay also redoes the assembly's moves by the ICP results."""
+    import json
+
+    kwargs = dict(SMALL, scatter="episode", encoder="descriptor", registration=registration)
+    a, b = AssemblyEnv(**kwargs), AssemblyEnv(**kwargs)
+    a.reset(seed=3)
+    b.reset(seed=99)  # another episode, another generator
+    rng = np.random.default_rng(0)
+
+    def some_action():
+        return int(rng.choice(np.flatnonzero(a.action_masks())))
+
+    first = some_action()
+    a.step(first)
+    record = json.loads(json.dumps(a.episode_record()))
+    assert record["actions"] == [first]
+    assert data_equivalence(b.restore_episode(record), a._observation())
+    assert np.array_equal(b.state.poses, a.state.poses)
+    ended, episodes = False, 0
+    while episodes < 2:
+        if ended:
+            assert data_equivalence(a.reset(), b.reset())
+            episodes += 1
+            continue
+        action = some_action()
+        out_a, out_b = a.step(action), b.step(action)
+        assert data_equivalence(out_a, out_b)
+        ended = out_a[2] or out_a[3]
+
+
+def test_an_episode_record_that_does_not_fit_is_named(env):
+    env.reset(seed=0)
+    action = int(np.flatnonzero(env.action_masks())[0])
+    env.step(action)
+    good = env.episode_record()
+    cases = [
+        ({"actions": []}, ArgumentError, "not an episode record"),
+        ({**good, "initial_poses": good["initial_poses"][:3]}, ArgumentError, r"\(3, 4, 4\)"),
+        ({**good, "np_random": {"bit_generator": "MT19937"}}, ArgumentError, "episode record"),
+        ({**good, "actions": [10**6]}, InvalidActionError, "out of range"),
+        ({**good, "actions": [action] * 20}, ArgumentError, "ended before action"),
+    ]
+    for record, kind, message in cases:
+        with pytest.raises(kind, match=message):
+            env.restore_episode(record)
+    env.restore_episode(good)
+    assert env.episode_record() == good

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from assemblerl.env import AssemblyEnv
 from assemblerl.errors import ArgumentError, UnknownFurnitureError
@@ -61,8 +62,6 @@ def test_run_directory_has_every_file(run_dir):
     assert summary["timesteps"] == 96 and summary["n_parts"] == 4
     assert not list(run_dir.glob("**/.*"))  # nothing half-written left behind
     (record,) = json.loads((run_dir / "environment.json").read_text())
-    import torch
-
     assert record["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     assert record["packages"]["torch"] == metadata.version("torch")
     assert record["packages"]["stable-baselines3"] == metadata.version("stable-baselines3")
@@ -254,6 +253,8 @@ def test_bad_metrics_and_checkpoint_state_name_their_file(tmp_path):
         "[1, 2]",
         '{"model": "a.zip", "timesteps": "abc", "wall_time": 1.0}',
         '{"model": "a.zip", "timesteps": 64, "wall_time": 1.0, "best": "x"}',
+        '{"model": "a.zip", "timesteps": 64, "wall_time": 1.0, "rollout": 3}',
+        '{"model": "a.zip", "timesteps": 64, "wall_time": 1.0, "next_eval": -1}',
     ):
         state.write_text(text)
         with pytest.raises(RunDirectoryError, match="not a checkpoint state") as info:
@@ -371,3 +372,121 @@ def test_resume_refuses_other_options_out_included(tmp_path):
     result = CliRunner().invoke(app, ["train", "--resume", str(tmp_path), "--out", "elsewhere"])
     assert result.exit_code == 2 and "give no other options" in result.output
     assert not (tmp_path / "elsewhere").exists() and list(tmp_path.iterdir()) == []
+
+
+def _params(path):
+    return load_model(path).policy.state_dict()
+
+
+def _same_run(a, b):
+    """Same evaluations (wall time and cache hit rate aside) and the same final policy,
+    bitwise."""
+    keys = [k for k in read_metrics(a)[0] if k not in ("wall_time", "cache_hit_rate")]
+    rows = [[[r[k] for k in keys] for r in read_metrics(d)] for d in (a, b)]
+    pa, pb = _params(a / FINAL_MODEL), _params(b / FINAL_MODEL)
+    return rows[0] == rows[1] and all(torch.equal(pa[k], pb[k]) for k in pa)
+
+
+@pytest.fixture(scope="module")
+def serial_run(tmp_path_factory):
+    """One env, checkpoint at 128 of 160 steps, mid-episode."""
+    config = TrainConfig(steps=160, masked=True, **TINY)
+    return train(config, out=tmp_path_factory.mktemp("serial"), progress_bar=False)
+
+
+@pytest.fixture(scope="module")
+def parallel_run(tmp_path_factory):
+    """Two env workers, initial poses drawn anew every episode (so the envs' own
+    generators matter), checkpoint at 128 of 160 steps."""
+    config = TrainConfig(
+        steps=160, masked=True, **{**TINY, "n_steps": 16}, n_envs=2, scatter="episode"
+    )
+    return train(config, out=tmp_path_factory.mktemp("parallel"), progress_bar=False)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("which", ["serial_run", "parallel_run"])
+def test_a_resumed_run_is_the_run_uninterrupted(which, request, tmp_path):
+    """Killed after its last checkpoint and resumed, a run gives the evaluations and the
+    final policy of the uninterrupted run, bitwise: the checkpoint, taken between two
+    rollouts, keeps the random generators and every env's episode so far (it used to
+    keep neither; the final policies then differ)."""
+    run = request.getfixturevalue(which)
+    copy = _copy(run, tmp_path)
+    state = json.loads((copy / CHECKPOINTS / "state.json").read_text())
+    rollout = json.loads((copy / CHECKPOINTS / state["rollout"]).read_text())
+    # the checkpoint finds an episode under way (replayed on resume)
+    assert any(record["actions"] for record in rollout["envs"])
+    assert state["timesteps"] < TrainConfig.load(copy / "config.json").steps
+    (copy / FINAL_MODEL).unlink()  # killed after the checkpoint
+    resume(copy, progress_bar=False)
+    assert _same_run(run, copy)
+
+
+@pytest.mark.slow
+def test_without_its_rollout_state_a_resume_differs(serial_run, tmp_path, monkeypatch):
+    """The test above can fail: resuming from the same checkpoint with the rollout state
+    left out (as before it was kept) gives another final policy."""
+    from assemblerl import rollout_state
+
+    monkeypatch.setattr(rollout_state, "restore", lambda *args: None)
+    copy = _copy(serial_run, tmp_path)
+    (copy / FINAL_MODEL).unlink()
+    resume(copy, progress_bar=False)
+    assert not _same_run(serial_run, copy)
+
+
+@pytest.mark.slow
+def test_a_checkpoint_of_an_older_version_resumes_from_fresh_episodes(run_dir, tmp_path):
+    copy = _copy(run_dir, tmp_path)
+    state_file = copy / CHECKPOINTS / "state.json"
+    state = json.loads(state_file.read_text())
+    (copy / CHECKPOINTS / state.pop("rollout")).unlink()
+    state.pop("next_eval")
+    state_file.write_text(json.dumps(state))
+    (copy / FINAL_MODEL).unlink()
+    with pytest.warns(UserWarning, match="without a rollout state"):
+        resume(copy, progress_bar=False)
+    assert [r["timesteps"] for r in read_metrics(copy)] == [32, 64, 96]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        ("missing", "rollout state is missing"),
+        ("not json", "cannot read the checkpoint's rollout state"),
+        ("keys", "not a rollout state: expected the keys"),
+        ("envs", "envs, monitor_rewards and episode_starts of 1 envs"),
+        ("poses", r"initial poses of shape \(2, 4, 4\)"),
+        ("action", "out of range"),
+        ("random", "not the random generators' states"),
+    ],
+)
+def test_a_bad_rollout_state_is_named_and_nothing_is_written(serial_run, tmp_path, edit, message):
+    copy = _copy(serial_run, tmp_path)
+    state = json.loads((copy / CHECKPOINTS / "state.json").read_text())
+    path = copy / CHECKPOINTS / state["rollout"]
+    data = json.loads(path.read_text())
+    if edit == "missing":
+        path.unlink()
+    elif edit == "not json":
+        path.write_text("{")
+    else:
+        if edit == "keys":
+            del data["eval_env"]
+        elif edit == "envs":
+            data["envs"] *= 2
+        elif edit == "poses":
+            data["envs"][0]["initial_poses"] = data["envs"][0]["initial_poses"][:2]
+        elif edit == "action":
+            data["envs"][0]["actions"] = [10**6]
+        elif edit == "random":
+            data["random"]["numpy"][1] = [1, 2]
+        path.write_text(json.dumps(data))
+    (copy / FINAL_MODEL).unlink()
+    before = _contents(copy)
+    with pytest.raises(RunDirectoryError, match=message) as info:
+        resume(copy, progress_bar=False)
+    assert str(path) in str(info.value)
+    assert _contents(copy) == before

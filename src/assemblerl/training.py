@@ -12,7 +12,10 @@ a killed one. A run directory holds::
                        its vector path, threads (see :mod:`assemblerl.provenance`)
     best_model.zip     the policy of the best evaluation so far
     final_model.zip    the policy at the end
-    checkpoints/       step_<n>.zip + state.json of the latest periodic checkpoint
+    checkpoints/       the latest periodic checkpoint, taken between two rollouts:
+                       step_<n>.zip (the model), step_<n>.rollout.json (random
+                       generators and where every env stands, see
+                       :mod:`assemblerl.rollout_state`) and state.json naming both
     tb/                TensorBoard logs
 
 Every file is written atomically (temporary file, then ``os.replace``).
@@ -30,6 +33,7 @@ import os
 import time
 import types
 import typing
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, nullcontext
 from dataclasses import asdict, dataclass, field
@@ -46,6 +50,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
+from assemblerl import rollout_state
 from assemblerl.env.assembly_env import AssemblyEnv
 from assemblerl.errors import AssemblerlError, seed_problem
 from assemblerl.evaluation import EpisodeResult, run_episode
@@ -481,8 +486,12 @@ class EvaluationCallback(BaseCallback):
         self.eval_env.reset(seed=config.seed)
         self.rows = [r for r in read_metrics(run_dir) if r["timesteps"] <= state["timesteps"]]
         self.started = time.perf_counter()
-        self._next_eval = state["timesteps"] + config.eval_every
-        self._next_ckpt = state["timesteps"] + config.checkpoint_every
+        self._next_eval = state.get("next_eval", state["timesteps"] + config.eval_every)
+        self._next_ckpt = self._checkpoint_after(state["timesteps"])
+
+    def _checkpoint_after(self, steps: int) -> int:
+        every = self.config.checkpoint_every
+        return (steps // every + 1) * every
 
     def elapsed(self) -> float:
         return self.state["wall_time"] + time.perf_counter() - self.started
@@ -493,10 +502,14 @@ class EvaluationCallback(BaseCallback):
         if steps >= self._next_eval:
             self._next_eval += self.config.eval_every
             keep_going = self.evaluate()
-        if steps >= self._next_ckpt:
-            self._next_ckpt += self.config.checkpoint_every
-            self.checkpoint()
         return keep_going
+
+    def _on_rollout_start(self) -> None:
+        # between two rollouts (the last one's update done, no step of the next taken):
+        # no partial rollout to keep, so the run can resume exactly from here
+        if self.num_timesteps >= self._next_ckpt:
+            self._next_ckpt = self._checkpoint_after(self.num_timesteps)
+            self.checkpoint()
 
     def evaluate(self) -> bool:
         results = [
@@ -523,10 +536,19 @@ class EvaluationCallback(BaseCallback):
         folder = self.run_dir / CHECKPOINTS
         path = folder / f"step_{self.num_timesteps}.zip"
         save_model(self.model, path)
-        state = {**self.state, "timesteps": self.num_timesteps, "wall_time": self.elapsed()}
-        atomic_write_text(folder / STATE_FILE, json.dumps({**state, "model": path.name}))
-        for old in folder.glob("step_*.zip"):
-            if old != path:
+        rollout = folder / f"step_{self.num_timesteps}.rollout.json"
+        atomic_write_text(rollout, json.dumps(rollout_state.capture(self.model, self.eval_env)))
+        state = {
+            **self.state,
+            "timesteps": self.num_timesteps,
+            "wall_time": self.elapsed(),
+            "next_eval": self._next_eval,
+            "model": path.name,
+            "rollout": rollout.name,
+        }
+        atomic_write_text(folder / STATE_FILE, json.dumps(state))  # the commit point
+        for old in folder.glob("step_*"):
+            if old not in (path, rollout):
                 old.unlink()
 
     def write_summary(self, last: dict[str, float] | None = None) -> None:
@@ -664,11 +686,13 @@ def resume(run_dir: str | os.PathLike[str], progress_bar: bool = True) -> Path:
         and state["timesteps"] >= 0
         and isinstance(state.get("wall_time"), (int, float))
         and _is_score(state.get("best"))
+        and isinstance(state.get("rollout", ""), str)
+        and _is_count(state.get("next_eval", 0))
     ):
         raise RunDirectoryError(
             f"{state_file}: not a checkpoint state (a JSON object with 'model', "
-            f"'timesteps', 'wall_time' and optionally 'best', a list of numbers): "
-            f"{str(state)[:200]}"
+            f"'timesteps', 'wall_time' and optionally 'best', a list of numbers, "
+            f"'rollout', a file name, and 'next_eval', a step): {str(state)[:200]}"
         )
     checkpoint = run_dir / CHECKPOINTS / state["model"]
     # built first, as train() does: a bad argument (e.g. a MODULE:NAME reward whose
@@ -677,12 +701,40 @@ def resume(run_dir: str | os.PathLike[str], progress_bar: bool = True) -> Path:
     return _learn(config, run_dir, state, checkpoint, progress_bar, eval_env)
 
 
+def _is_count(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
 def _is_score(best: object) -> bool:
     if best is None:
         return True
     return isinstance(best, list) and all(
         isinstance(v, (int, float)) and not isinstance(v, bool) for v in best
     )
+
+
+def _restore_rollout(
+    model: BaseAlgorithm, eval_env: AssemblyEnv, run_dir: Path, state: dict[str, Any]
+) -> None:
+    """Put the envs and generators back where the checkpoint found them, so the run goes
+    on as it would have uninterrupted. A checkpoint written before rollout states were
+    kept (no ``rollout`` in its state) resumes from fresh episodes, with a warning."""
+    if "rollout" not in state:
+        warnings.warn(
+            f"{run_dir / CHECKPOINTS / STATE_FILE}: a checkpoint without a rollout state "
+            "(written by an older assemblerl): the run resumes from fresh episodes and "
+            "reseeded generators, not as it would have gone on",
+            stacklevel=3,
+        )
+        return
+    path = run_dir / CHECKPOINTS / state["rollout"]
+    if not path.is_file():
+        raise RunDirectoryError(f"{path}: the checkpoint's rollout state is missing")
+    data = read_json(path, "the checkpoint's rollout state")
+    try:
+        rollout_state.restore(model, eval_env, data)
+    except AssemblerlError as exc:  # ArgumentError, InvalidActionError: a record that misfits
+        raise RunDirectoryError(f"{path}: does not fit this run: {exc}") from exc
 
 
 def _learn(
@@ -703,6 +755,8 @@ def _learn(
             model = load_model(checkpoint, env=env, masked=config.masked)
             model.tensorboard_log = str(run_dir / "tb")
         callback = EvaluationCallback(config, run_dir, state, eval_env)
+        if checkpoint is not None:
+            _restore_rollout(model, callback.eval_env, run_dir, state)
         record_environment(run_dir)  # once everything this start needs is built
         remaining = config.steps - state["timesteps"]
         if remaining > 0:

@@ -14,7 +14,7 @@ from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 from scipy.spatial.transform import Rotation
 
-from assemblerl.assembly.actions import decode, n_actions
+from assemblerl.assembly.actions import decode, encode, n_actions
 from assemblerl.assembly.state import AssemblyState, Outcome
 from assemblerl.errors import ArgumentError
 from assemblerl.features.encoders import (
@@ -300,6 +300,8 @@ class AssemblyEnv(gym.Env):
         self.state: AssemblyState | None = None
         self._ended = False
         """True once a step returned terminated or truncated, until the next reset."""
+        self._actions: list[int] = []
+        """Flat indices of the actions taken since the last reset (see episode_record)."""
 
     # ------------------------------------------------------------------ observation
 
@@ -378,12 +380,56 @@ class AssemblyEnv(gym.Env):
             fixed = self.pose_seed is not None
             rng = np.random.default_rng(self.pose_seed) if fixed else self.np_random
             self._initial_poses = scatter_poses(self.furniture, rng, self.scatter_config)
+        return self._begin_episode()
+
+    def _begin_episode(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         self.state = AssemblyState.initial(self.furniture, self._initial_poses)
         self._steps = 0
         self._ended = False
+        self._actions = []
         self._score = self.scorer.score(self.state)
         self.reward_fn.reset(self._score)
         return self._observation(), self._info(self._score, {}, None, None)
+
+    def episode_record(self) -> dict[str, Any]:
+        """Where this env stands, as JSON values: the episode's initial poses, the
+        actions taken since its reset, and the state of ``np_random``. The env is
+        deterministic given these, so :meth:`restore_episode` on an env of the same
+        arguments puts it back exactly (training checkpoints use it to resume a run
+        mid-episode as it would have gone on)."""
+        self._require_reset("episode_record")
+        return {
+            "initial_poses": self._initial_poses.tolist(),
+            "actions": list(self._actions),
+            "np_random": self.np_random.bit_generator.state,
+        }
+
+    def restore_episode(self, record: dict[str, Any]) -> dict[str, np.ndarray]:
+        """Put the env where :meth:`episode_record` found it (replaying the recorded
+        actions from the recorded initial poses) and return its observation. A record
+        that does not fit this env is an :class:`ArgumentError` saying what does not fit
+        (the env then needs a reset)."""
+        shape = (self.furniture.n_parts, 4, 4)
+        try:
+            poses = np.asarray(record["initial_poses"], dtype=float)
+            actions = [int(a) for a in record["actions"]]
+            generator = type(self.np_random.bit_generator)()
+            generator.state = record["np_random"]  # checked before anything changes
+        except (KeyError, IndexError, TypeError, ValueError, OverflowError) as exc:
+            raise ArgumentError(f"not an episode record of this env: {exc!r}") from exc
+        if poses.shape != shape or not np.isfinite(poses).all():
+            raise ArgumentError(
+                f"episode record: initial poses of shape {poses.shape} (finite: "
+                f"{bool(np.isfinite(poses).all())}), expected finite {shape}"
+            )
+        self._initial_poses = poses
+        self._begin_episode()
+        for i, action in enumerate(actions):
+            if self._ended:
+                raise ArgumentError(f"episode record: the episode ended before action {i}")
+            self.step(action)  # an index out of range is InvalidActionError
+        self.np_random.bit_generator.state = generator.state
+        return self._observation()
 
     def step(
         self, action: int | np.integer
@@ -398,6 +444,7 @@ class AssemblyEnv(gym.Env):
         # decode checks the type: an int, a numpy integer or a 0-d / 1-element integer
         # array (what SB3 and Gymnasium pass); a float or a bool is InvalidActionError
         act = decode(action, self.furniture.n_parts, self.furniture.sites_per_part)
+        self._actions.append(encode(act, self.furniture.n_parts, self.furniture.sites_per_part))
         state, outcome = self.state.apply(self.furniture, act)
         self._steps += 1
         last = state.complete or self._steps >= self.preset.max_steps
