@@ -64,12 +64,8 @@ def _decoded(states: Any) -> tuple[Any, Any, torch.Tensor]:
     return python, numpy_state, torch_state
 
 
-def set_random_states(states: dict[str, Any]) -> None:
-    """Set the global generators from :func:`random_states` (all checked first)."""
-    _apply(_decoded(states))
-
-
 def _apply(generators: tuple[Any, Any, torch.Tensor]) -> None:
+    """Set the global generators to states :func:`_decoded` checked."""
     python, numpy_state, torch_state = generators
     random.setstate(python)
     np.random.set_state(numpy_state)

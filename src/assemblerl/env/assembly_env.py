@@ -417,10 +417,11 @@ class AssemblyEnv(gym.Env):
             generator.state = record["np_random"]  # checked before anything changes
         except (KeyError, IndexError, TypeError, ValueError, OverflowError) as exc:
             raise ArgumentError(f"not an episode record of this env: {exc!r}") from exc
-        if poses.shape != shape or not np.isfinite(poses).all():
+        finite = bool(np.isfinite(poses).all())
+        if poses.shape != shape or not finite:
             raise ArgumentError(
                 f"episode record: initial poses of shape {poses.shape} (finite: "
-                f"{bool(np.isfinite(poses).all())}), expected finite {shape}"
+                f"{finite}), expected finite {shape}"
             )
         self._initial_poses = poses
         self._begin_episode()
