@@ -248,7 +248,8 @@ def test_a_restored_episode_goes_on_as_the_recorded_one(registration):
     while episodes < 2:
         if ended:
             assert data_equivalence(a.reset(), b.reset())
-            episodes += 1
+            assert np.array_equal(a.state.poses, b.state.poses)  # drawn from np_random
+            ended, episodes = False, episodes + 1
             continue
         action = some_action()
         out_a, out_b = a.step(action), b.step(action)
