@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from assemblerl.audit import audit_furniture
 from assemblerl.cli import app
 from assemblerl.env import AssemblyEnv
 from assemblerl.errors import ArgumentError
@@ -240,3 +241,14 @@ def test_audit_takes_a_reward_of_ones_own(plugins):
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     assert SPEC in result.output and "meet the goal" in result.output
+
+
+def test_a_scorer_shared_by_rewards_keeps_the_clouds_one_of_them_reads(plugins):
+    # the paper's reward reads the measures only, so its env's scorer keeps no clouds;
+    # audited beside it, a reward of one's own (reads_clouds by default) still gets them
+    assert not AssemblyEnv("proc_stool_s1", n_points=2000).scorer.config.keep_clouds
+    steps = audit_furniture(
+        "proc_stool_s1", ("assemblerl", SPEC), n_orders=1, n_wrong=2, n_points=2000
+    )
+    assert {s.reward_name for s in steps} == {"assemblerl", SPEC}
+    assert all(s.score is None or s.score.points is not None for s in steps)

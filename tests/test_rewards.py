@@ -42,6 +42,12 @@ def test_registry_lists_every_variant_and_rejects_unknown():
         make_reward("assemblerl", tolerance=0.1)
 
 
+def test_only_the_rewards_that_read_clouds_have_them_kept():
+    # the scorer keeps 18 bytes a point per cached score for these alone
+    builtin = {n: cls for n, cls in REWARDS.items() if cls.__module__.startswith("assemblerl.")}
+    assert {n for n, cls in builtin.items() if cls.reads_clouds} == {"assemblerl-plus"}
+
+
 def test_preset_fills_n_th():
     reward = make_reward("assemblerl", PAPER_PRESETS["desk_mikael_1064"])
     assert reward.config.n_th == 155

@@ -82,6 +82,24 @@ def test_two_scorers_agree_exactly(table: Furniture, mode: str) -> None:
         _assert_same(a.score(state), b.score(state))
 
 
+@pytest.mark.parametrize("mode", ["official", "robust"])
+def test_score_without_clouds_keeps_the_same_measures(table: Furniture, mode: str) -> None:
+    config = ScorerConfig(n_points=2000, registration=mode)
+    full = CloudScorer(table, config)
+    lean = CloudScorer(table, dataclasses.replace(config, keep_clouds=False))
+    for state in _states(table)[:3]:
+        a, b = full.score(state), lean.score(state)
+        assert a.measures == b.measures and a.n_iterations == b.n_iterations
+        np.testing.assert_array_equal(a.transformation, b.transformation)
+        assert a.points.shape == (2000, 3) and a.distances.shape == a.labels.shape == (2000,)
+        assert b.points is None and b.distances is None and b.labels is None
+        np.testing.assert_array_equal(b.target, full.target)
+        with pytest.raises(ValueError, match="reads_clouds"):
+            b.part_distances(0)
+    with pytest.raises(ValueError, match="keep_clouds"):
+        ScorerConfig(keep_clouds="no")
+
+
 def _decision_pairs(furniture: Furniture, fast: CloudScorer, ref: CloudScorer, n_th: int):
     """(fast, reference) decisions of Alg. 1 on every audit step; in official mode the
     assembly follows the reference's registration after a step within n_th."""
@@ -170,7 +188,9 @@ def test_robust_anchors_cover_every_place_the_seed_fits() -> None:
     from assemblerl.env.assembly_env import AssemblyEnv
     from conftest import PAPER
 
-    env = AssemblyEnv("shelf_liden_0922", library=PAPER, registration="robust")
+    env = AssemblyEnv(
+        "shelf_liden_0922", library=PAPER, registration="robust", reward="assemblerl-plus"
+    )
     env.reset(seed=0)
     state = env.state
     (order,) = correct_sequences(env.ground_truth, state, np.random.default_rng(0), 1)

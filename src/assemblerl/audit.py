@@ -122,14 +122,17 @@ def audit_furniture(
     for label, value, low in (("n_orders", n_orders, 1), ("n_wrong", n_wrong, 0)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
             raise ArgumentError(f"{label} must be a whole number >= {low}, got {value!r}")
-    envs = {}
-    for name in rewards:
-        env = AssemblyEnv(
+    envs = {
+        name: AssemblyEnv(
             furniture, reward=name, library=library, registration=registration, **env_kwargs
         )
-        if envs:
-            env.scorer = next(iter(envs.values())).scorer
-        envs[name] = env
+        for name in rewards
+    }
+    # the shared scorer keeps the clouds when any of the rewards reads them
+    shared = next((e for e in envs.values() if e.scorer.config.keep_clouds), None)
+    shared = shared or next(iter(envs.values()))
+    for env in envs.values():
+        env.scorer = shared.scorer
     first = next(iter(envs.values()))
     first.reset(seed=seed)
     for env in envs.values():

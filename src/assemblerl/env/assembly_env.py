@@ -271,6 +271,8 @@ class AssemblyEnv(gym.Env):
                 registration=registration,
                 sample_seed=sample_seed,
                 cache_size=cache_size,
+                # a cached score keeps its clouds only for a reward that reads them
+                keep_clouds=getattr(self.reward_fn, "reads_clouds", True),
                 icp=ICPConfig(backend=icp_backend),
             ),
         )

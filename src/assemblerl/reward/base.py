@@ -77,6 +77,11 @@ class Reward:
 
     name: ClassVar[str] = ""
     uses_ground_truth: ClassVar[bool] = False
+    reads_clouds: ClassVar[bool] = True
+    """The reward reads a score's per-point arrays (``points``, ``distances``,
+    ``labels``, ``part_distances``), so the environment's scorer keeps them (18 bytes a
+    point per cached score). True unless a reward says otherwise, so a reward of one's
+    own gets them; the rewards that read only the measures set False."""
     Config: ClassVar[type] = InvalidConfig
 
     def __init__(self, config: object | None = None) -> None:

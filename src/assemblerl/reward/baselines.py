@@ -26,6 +26,7 @@ class StepSupervisedReward(Reward):
     """BL1: +5 for every action connecting a correct pair, -5 otherwise."""
 
     name = "bl1"
+    reads_clouds = False
     uses_ground_truth = True
     Config = BaselineConfig
 
@@ -40,6 +41,7 @@ class EpisodeSupervisedReward(EpisodicReward):
     otherwise; 0 before the end."""
 
     name = "bl2"
+    reads_clouds = False
     uses_ground_truth = True
     verdict_term = "reward_supervised"
     Config = BaselineConfig

@@ -41,6 +41,7 @@ class AssembleRLReward(Reward):
     when incorrectness <= n_th, else -5."""
 
     name = "assemblerl"
+    reads_clouds = False
     Config = AlgorithmConfig
 
     def attach(self, ctx: StepContext) -> RewardResult:
@@ -58,6 +59,7 @@ class IncorrectnessReward(Reward):
     """Ablation ``cor``: incorrectness only (+5 / -5), incompleteness ignored."""
 
     name = "cor"
+    reads_clouds = False
     Config = AlgorithmConfig
 
     def attach(self, ctx: StepContext) -> RewardResult:
@@ -73,6 +75,7 @@ class IncompletenessReward(Reward):
     +5)."""
 
     name = "cmp"
+    reads_clouds = False
     Config = AlgorithmConfig
 
     def attach(self, ctx: StepContext) -> RewardResult:
@@ -93,6 +96,7 @@ class SparseReward(EpisodicReward):
     """
 
     name = "sparse"
+    reads_clouds = False
     Config = AlgorithmConfig
 
     def reset(self, initial: Score) -> None:
@@ -124,6 +128,7 @@ class ChamferReward(Reward):
     """Ablation ``cd``: dense ``-scale * CD(P^t, P^T)`` after every attaching step."""
 
     name = "cd"
+    reads_clouds = False
     Config = ChamferConfig
 
     def attach(self, ctx: StepContext) -> RewardResult:
@@ -139,6 +144,7 @@ class DeltaChamferReward(Reward):
     paper's footnote)."""
 
     name = "delta-cd"
+    reads_clouds = False
     Config = ChamferConfig
 
     def attach(self, ctx: StepContext) -> RewardResult:

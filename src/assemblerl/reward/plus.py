@@ -171,6 +171,7 @@ class AssembleRLPlusReward(Reward):
     """Per-part, scale-relative placement, registration and new-surface checks."""
 
     name = "assemblerl-plus"
+    reads_clouds = True  # per-part checks read the points of P^t
     Config = PlusConfig
 
     def attach(self, ctx: StepContext) -> RewardResult:

@@ -50,7 +50,12 @@ loops, 1.7-3.7x faster per score, results equal up to the last bits of the poses
 Scores are memoised by a canonical key (the set of connections; in ``official`` mode
 also the assembly's pose, which ICP starts from) in a bounded LRU cache: with fixed
 initial poses a state reached again costs a dictionary lookup, and a cached score is the
-very object an uncached computation returned.
+very object an uncached computation returned. A score keeps its per-point arrays (the
+registered P^t, its distances to P^T, the part of every point: 18 bytes a point, 180 KB
+at 10000 points) only when ``ScorerConfig.keep_clouds`` asks for them; the environment
+asks when its reward reads them (:attr:`~assemblerl.reward.base.Reward.reads_clouds`),
+so a full cache of the paper's reward holds measures and poses, not up to ~370 MB of
+clouds.
 """
 
 from __future__ import annotations
@@ -103,6 +108,10 @@ class ScorerConfig:
     """Seed of the target cloud and (with the connection set) of every partial cloud."""
     cache_size: int = 2048
     """Scores kept in the LRU cache; 0 disables it."""
+    keep_clouds: bool = True
+    """Keep every score's per-point arrays (:attr:`Score.points`, :attr:`Score.distances`,
+    :attr:`Score.labels`); False keeps the measures, the pose and the iteration count only
+    (what every reward of the paper reads)."""
     icp: ICPConfig = field(default_factory=ICPConfig)
     """ICP of ``official`` mode and of the final refinement of ``robust`` mode."""
     search: MultiStartConfig = field(default_factory=MultiStartConfig)
@@ -140,6 +149,8 @@ class ScorerConfig:
             raise ValueError(f"invalid scorer settings: {self}")
         if self.anchor_shift < 0.0 or self.anchor_degrees < 0.0 or self.anchor_ratio < 1.0:
             raise ValueError(f"invalid anchor settings: {self}")
+        if not isinstance(self.keep_clouds, bool):
+            raise ValueError(f"keep_clouds must be True or False, got {self.keep_clouds!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -152,14 +163,17 @@ class Score:
     transformation : (4, 4) float
         Registration result: maps the sampled cloud (world frame in ``official`` mode,
         the seed's frame in ``robust`` mode) onto the target.
-    distances : (n,) float32
+    distances : (n,) float32 or None
         Distance of every registered point of P^t to P^T.
-    labels : (n,) int16
+    labels : (n,) int16 or None
         Part of every point of P^t.
     n_iterations : int
         ICP iterations of the (final) registration.
     points : (n, 3) float32 or None
         The registered P^t (rewards that judge parts by their points use it).
+
+    ``points``, ``distances`` and ``labels`` are None when the scorer did not keep them
+    (``ScorerConfig(keep_clouds=False)``).
     target : (m, 3) float or None
         P^T (the scorer's own array, shared by all its scores; rewards that compare
         P^t with the target surface use it).
@@ -167,8 +181,8 @@ class Score:
 
     measures: Measures
     transformation: np.ndarray
-    distances: np.ndarray
-    labels: np.ndarray
+    distances: np.ndarray | None
+    labels: np.ndarray | None
     n_iterations: int
     points: np.ndarray | None = None
     target: np.ndarray | None = None
@@ -179,7 +193,16 @@ class Score:
                 getattr(self, name).setflags(write=False)
 
     def part_distances(self, part: int) -> np.ndarray:
-        """Distances to P^T of the points of P^t sampled on ``part``."""
+        """Distances to P^T of the points of P^t sampled on ``part``.
+
+        :raises ValueError: the score kept no per-point arrays (a reward that reads them
+            sets ``reads_clouds = True``; the scorer then keeps them).
+        """
+        if self.distances is None or self.labels is None:
+            raise ValueError(
+                "this score kept no per-point arrays (ScorerConfig(keep_clouds=False)); a "
+                "reward that reads them sets the class attribute reads_clouds = True"
+            )
         return self.distances[self.labels == part]
 
 
@@ -339,12 +362,13 @@ class CloudScorer:
         measures = compute_measures(
             moved, self.target, self.target_tree, cfg.d_th, partial_to_target=result.distances
         )
+        keep = cfg.keep_clouds
         return Score(
             measures=measures,
             transformation=np.array(result.transformation, dtype=np.float64),
-            distances=result.distances.astype(np.float32),
-            labels=labels.astype(np.int16),
+            distances=result.distances.astype(np.float32) if keep else None,
+            labels=labels.astype(np.int16) if keep else None,
             n_iterations=result.n_iterations,
-            points=moved.astype(np.float32),
+            points=moved.astype(np.float32) if keep else None,
             target=self.target,
         )
