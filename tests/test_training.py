@@ -252,6 +252,7 @@ def test_bad_metrics_and_checkpoint_state_name_their_file(tmp_path):
         '{"timesteps": 64, "wall_time": 1.0}',
         "[1, 2]",
         '{"model": "a.zip", "timesteps": "abc", "wall_time": 1.0}',
+        '{"model": "a.zip", "timesteps": true, "wall_time": 1.0}',
         '{"model": "a.zip", "timesteps": 64, "wall_time": 1.0, "best": "x"}',
         '{"model": "a.zip", "timesteps": 64, "wall_time": 1.0, "rollout": 3}',
         '{"model": "a.zip", "timesteps": 64, "wall_time": 1.0, "next_eval": -1}',

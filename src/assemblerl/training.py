@@ -682,8 +682,7 @@ def resume(run_dir: str | os.PathLike[str], progress_bar: bool = True) -> Path:
     if not (
         isinstance(state, dict)
         and isinstance(state.get("model"), str)
-        and isinstance(state.get("timesteps"), int)
-        and state["timesteps"] >= 0
+        and _is_count(state.get("timesteps"))
         and isinstance(state.get("wall_time"), (int, float))
         and _is_score(state.get("best"))
         and isinstance(state.get("rollout", ""), str)
