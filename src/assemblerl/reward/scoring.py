@@ -171,12 +171,12 @@ class Score:
         ICP iterations of the (final) registration.
     points : (n, 3) float32 or None
         The registered P^t (rewards that judge parts by their points use it).
-
-    ``points``, ``distances`` and ``labels`` are None when the scorer did not keep them
-    (``ScorerConfig(keep_clouds=False)``).
     target : (m, 3) float or None
         P^T (the scorer's own array, shared by all its scores; rewards that compare
         P^t with the target surface use it).
+
+    ``points``, ``distances`` and ``labels`` are None when the scorer did not keep them
+    (``ScorerConfig(keep_clouds=False)``).
     """
 
     measures: Measures
