@@ -422,6 +422,24 @@ def test_a_resumed_run_is_the_run_uninterrupted(which, request, tmp_path):
     (copy / FINAL_MODEL).unlink()  # killed after the checkpoint
     resume(copy, progress_bar=False)
     assert _same_run(run, copy)
+    # TensorBoard shows each step once: what the killed run logged after its checkpoint
+    # is purged (train/* of the update before the checkpoint is not logged again)
+    steps = _tensorboard_steps(copy)
+    assert steps == {
+        tag: [s for s in got if s <= state["timesteps"] or not tag.startswith("train/")]
+        for tag, got in _tensorboard_steps(run).items()
+    }
+    assert steps["time/fps"][-1] == TrainConfig.load(copy / "config.json").steps
+
+
+def _tensorboard_steps(run_dir):
+    """Steps of every scalar tag as TensorBoard shows them (restarts purged)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    (folder,) = (run_dir / "tb").iterdir()
+    events = EventAccumulator(str(folder))
+    events.Reload()
+    return {tag: [e.step for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
 
 
 @pytest.mark.slow

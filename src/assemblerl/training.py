@@ -47,7 +47,8 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.logger import Logger, TensorBoardOutputFormat
+from stable_baselines3.common.utils import configure_logger
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 from assemblerl import rollout_state
@@ -700,6 +701,24 @@ def resume(run_dir: str | os.PathLike[str], progress_bar: bool = True) -> Path:
     return _learn(config, run_dir, state, checkpoint, progress_bar, eval_env)
 
 
+def _resumed_logger(model: BaseAlgorithm, timesteps: int) -> Logger:
+    """The logger ``learn()`` would set up to continue a run (the same ``tb/ppo_<n>``
+    folder), whose TensorBoard writer hides what the killed run logged after its
+    checkpoint at ``timesteps``: torch's ``SummaryWriter(purge_step=...)`` marks a restart
+    there, and TensorBoard drops the earlier events at or after that step (SB3 has no
+    option for it, so its writer is swapped). The logs of ``timesteps`` itself were
+    written before the checkpoint was taken, so they stay."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    logger = configure_logger(model.verbose, model.tensorboard_log, "ppo", False)
+    for output in logger.output_formats:
+        if isinstance(output, TensorBoardOutputFormat):
+            folder = output.writer.log_dir
+            output.writer.close()  # leaves an events file holding only its header
+            output.writer = SummaryWriter(log_dir=folder, purge_step=timesteps + 1)
+    return logger
+
+
 def _is_count(value: object) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
@@ -753,6 +772,7 @@ def _learn(
         else:
             model = load_model(checkpoint, env=env, masked=config.masked)
             model.tensorboard_log = str(run_dir / "tb")
+            model.set_logger(_resumed_logger(model, state["timesteps"]))
         callback = EvaluationCallback(config, run_dir, state, eval_env)
         if checkpoint is not None:
             _restore_rollout(model, callback.eval_env, run_dir, state)
