@@ -772,10 +772,11 @@ def _learn(
         else:
             model = load_model(checkpoint, env=env, masked=config.masked)
             model.tensorboard_log = str(run_dir / "tb")
-            model.set_logger(_resumed_logger(model, state["timesteps"]))
         callback = EvaluationCallback(config, run_dir, state, eval_env)
         if checkpoint is not None:
             _restore_rollout(model, callback.eval_env, run_dir, state)
+            # after the checks of the restore: a bad rollout file leaves the run untouched
+            model.set_logger(_resumed_logger(model, state["timesteps"]))
         record_environment(run_dir)  # once everything this start needs is built
         remaining = config.steps - state["timesteps"]
         if remaining > 0:
