@@ -69,6 +69,8 @@ BEST_MODEL = "best_model.zip"
 FINAL_MODEL = "final_model.zip"
 CHECKPOINTS = "checkpoints"
 STATE_FILE = "state.json"
+TB_LOG_NAME = "ppo"
+"""SB3's ``tb_log_name``: TensorBoard logs go to ``tb/ppo_<n>`` of the run directory."""
 METRIC_FIELDS = (
     "timesteps",
     "wall_time",
@@ -710,7 +712,7 @@ def _resumed_logger(model: BaseAlgorithm, timesteps: int) -> Logger:
     written before the checkpoint was taken, so they stay."""
     from torch.utils.tensorboard import SummaryWriter
 
-    logger = configure_logger(model.verbose, model.tensorboard_log, "ppo", False)
+    logger = configure_logger(model.verbose, model.tensorboard_log, TB_LOG_NAME, False)
     for output in logger.output_formats:
         if isinstance(output, TensorBoardOutputFormat):
             folder = output.writer.log_dir
@@ -775,16 +777,18 @@ def _learn(
         callback = EvaluationCallback(config, run_dir, state, eval_env)
         if checkpoint is not None:
             _restore_rollout(model, callback.eval_env, run_dir, state)
-            # after the checks of the restore: a bad rollout file leaves the run untouched
-            model.set_logger(_resumed_logger(model, state["timesteps"]))
         record_environment(run_dir)  # once everything this start needs is built
         remaining = config.steps - state["timesteps"]
         if remaining > 0:
+            if checkpoint is not None:
+                # after the restore's checks, so a bad rollout file leaves the run
+                # untouched, and only when there is something left to log
+                model.set_logger(_resumed_logger(model, state["timesteps"]))
             model.learn(
                 total_timesteps=remaining,
                 callback=callback,
                 reset_num_timesteps=checkpoint is None,
-                tb_log_name="ppo",
+                tb_log_name=TB_LOG_NAME,
                 progress_bar=progress_bar,
             )
         else:
