@@ -58,9 +58,12 @@ def main() -> None:
     parser.add_argument("--depth", type=int, default=3)
     args = parser.parse_args()
     rewards = args.reward or ["assemblerl", "assemblerl-plus"]
-    columns = ("furniture", "points", "reward", "keeps clouds", "scores", "bytes per score")
-    print("| " + " | ".join(columns) + " | full cache MB |")
-    print("|---|---|---|---|---|---|---|")
+    columns = (
+        "furniture", "points", "reward", "keeps clouds", "scores", "bytes per score",
+        "full cache MB",
+    )  # fmt: skip
+    print("| " + " | ".join(columns) + " |")
+    print("|---" * len(columns) + "|")
     for name in args.furniture:
         for reward in rewards:
             env = AssemblyEnv(name, reward=reward, library=args.library, n_points=args.points)

@@ -128,12 +128,11 @@ def audit_furniture(
         )
         for name in rewards
     }
-    # the shared scorer keeps the clouds when any of the rewards reads them
-    shared = next((e for e in envs.values() if e.scorer.config.keep_clouds), None)
-    shared = shared or next(iter(envs.values()))
-    for env in envs.values():
-        env.scorer = shared.scorer
     first = next(iter(envs.values()))
+    # the shared scorer keeps the clouds when any of the rewards reads them
+    shared = next((e for e in envs.values() if e.scorer.config.keep_clouds), first).scorer
+    for env in envs.values():
+        env.scorer = shared
     first.reset(seed=seed)
     for env in envs.values():
         env.reset(seed=seed)
