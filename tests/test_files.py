@@ -2,9 +2,18 @@
 
 from __future__ import annotations
 
+import os
+import stat
+
 import pytest
 
-from assemblerl.files import atomic_path, atomic_paths, shared_mode
+from assemblerl.files import (
+    OutputPathError,
+    atomic_path,
+    atomic_paths,
+    check_output_file,
+    shared_mode,
+)
 
 
 def _listing(folder):
@@ -44,3 +53,20 @@ def test_an_error_leaves_every_target_and_no_temporary_file(tmp_path):
             raise RuntimeError("disk full")
     assert a.read_text() == "old a" and not b.exists()
     assert _listing(tmp_path) == ["w.pt"]
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs FIFOs")
+def test_a_fifo_or_device_in_the_way_is_refused_not_replaced(tmp_path):
+    # os.replace would put a plain file where the FIFO (or /dev/null) was
+    fifo = tmp_path / "picture.png"
+    os.mkfifo(fifo)
+    with pytest.raises(OutputPathError, match="not a regular file"):
+        check_output_file(fifo)
+    with pytest.raises(OutputPathError, match="not a regular file"):
+        with atomic_paths(tmp_path / "other.txt", fifo) as temps:
+            for tmp in temps:
+                tmp.write_text("x")
+    assert stat.S_ISFIFO(fifo.lstat().st_mode)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["picture.png"]
+    with pytest.raises(OutputPathError, match="is a folder"):
+        check_output_file(tmp_path)

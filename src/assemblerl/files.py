@@ -38,6 +38,9 @@ def atomic_paths(*paths: str | os.PathLike[str]) -> Iterator[list[Path]]:
     them replaces the old ones. On an error every temporary file is removed; an error
     before the moves (in the block, or a full disk) leaves every target as it was."""
     targets = [Path(p) for p in paths]
+    for path in targets:  # os.replace would put a plain file in place of a device or FIFO
+        if path.exists() and not path.is_file():
+            raise OutputPathError(path, _not_a_file(path))
     temps: list[Path] = []
     try:
         for path in targets:
@@ -91,16 +94,26 @@ def blocking_parent(path: Path) -> Path | None:
 
 
 def check_output_file(path: str | os.PathLike[str]) -> Path:
-    """``path`` as a :class:`Path`, if a file can be written there: it is not an existing
-    folder and none of its existing parents is a file (missing ones are created later).
+    """``path`` as a :class:`Path`, if a file can be written there: it is a regular file
+    or absent (not a folder, device or FIFO) and none of its existing parents is a file
+    (missing ones are created later).
 
     :raises OutputPathError: naming the path and what is in the way.
     """
     path = Path(path)
-    if path.is_dir():
-        raise OutputPathError(path, "is a folder; give a file name")
+    if path.exists() and not path.is_file():
+        raise OutputPathError(path, _not_a_file(path))
     _check_parents(path)
     return path
+
+
+def _not_a_file(path: Path) -> str:
+    """What is in the way of writing a file at ``path`` (which exists, not as a regular
+    file): a folder, or a device, FIFO or socket, which writing through a temporary
+    file would replace rather than write into."""
+    if path.is_dir():
+        return "is a folder; give a file name"
+    return "is not a regular file (a device, FIFO or socket); give a file name"
 
 
 def check_output_folder(path: str | os.PathLike[str]) -> Path:
