@@ -16,6 +16,9 @@ environment treats alike) gives -1 and changes nothing.
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
+import typing
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -154,6 +157,8 @@ def reward_class(spec: str) -> type[Reward]:
     train --reward``, grids, the audit), including in the worker processes of a grid,
     which import the module again: it must be importable there (installed, or on
     ``PYTHONPATH``)."""
+    if not isinstance(spec, str):
+        raise ArgumentError(f"reward must be a name (str), got {spec!r}; valid: {reward_names()}")
     module, name = import_spec(spec, "reward")
     cls = REWARDS.get(name)
     if cls is None:
@@ -178,4 +183,46 @@ def make_reward(name: str, preset: Preset | None = None, **overrides: object) ->
     if preset is not None and "n_th" in fields:
         values["n_th"] = preset.n_th
     values.update(overrides)
-    return cls(cls.Config(**values))
+    return cls(config_from(cls.Config, values, f"reward {name!r}"))
+
+
+def config_from(config: type, values: dict[str, object], where: str) -> object:
+    """``config(**values)`` with each value checked against its field's annotation
+    first, so a wrong setting fails when the reward is built, naming it, not at the first
+    step: an ``int`` field takes a whole number, a ``float`` field a finite number (a
+    bool is neither), a nested config dataclass a dict of its own fields (checked the
+    same way) or an instance. Other annotations are passed through unchecked.
+
+    :raises ArgumentError: naming ``where``, the field and the value.
+    """
+    try:
+        hints = typing.get_type_hints(config)
+    except Exception:  # a plugin's annotation that does not resolve: nothing to check by
+        hints = {}
+    checked: dict[str, object] = {}
+    for key, value in values.items():
+        hint = hints.get(key)
+        label = f"{where}: setting {key!r}"
+        if dataclasses.is_dataclass(hint) and isinstance(hint, type):
+            if isinstance(value, dict):
+                known = {f.name for f in dataclasses.fields(hint)}
+                unknown = sorted(set(value) - known)
+                if unknown:
+                    raise ArgumentError(f"{label} has no fields {unknown}; it has {sorted(known)}")
+                value = config_from(hint, value, f"{where} {key}")
+            elif not isinstance(value, hint):
+                raise ArgumentError(
+                    f"{label} must be {hint.__name__} or a dict of its fields, got {value!r}"
+                )
+        elif hint is int and (isinstance(value, bool) or not isinstance(value, numbers.Integral)):
+            raise ArgumentError(f"{label} must be a whole number, got {value!r}")
+        elif hint is float:
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise ArgumentError(f"{label} must be a number, got {value!r}")
+            if not math.isfinite(value):
+                raise ArgumentError(f"{label} must be finite, got {value!r}")
+            value = float(value)
+        if hint is int:
+            value = int(value)  # type: ignore[call-overload]
+        checked[key] = value
+    return config(**checked)

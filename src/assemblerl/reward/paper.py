@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from assemblerl.errors import ArgumentError
 from assemblerl.reward.base import (
     EpisodicReward,
     InvalidConfig,
@@ -28,6 +29,10 @@ class AlgorithmConfig:
     incomplete: float = -10.0
     """Incompleteness did not decrease (the episode ends)."""
     invalid: InvalidConfig = field(default_factory=InvalidConfig)
+
+    def __post_init__(self) -> None:
+        if self.n_th < 0:
+            raise ArgumentError(f"n_th must be >= 0 (a count of points), got {self.n_th}")
 
 
 def _incompleteness_failed(ctx: StepContext) -> bool:
