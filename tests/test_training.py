@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 from importlib import metadata
 from pathlib import Path
 
@@ -19,9 +20,11 @@ from assemblerl.training import (
     BEST_MODEL,
     CHECKPOINTS,
     FINAL_MODEL,
+    EvaluationCallback,
     RunDirectoryError,
     TrainConfig,
     TrainConfigError,
+    TrainingInterrupted,
     _vec_env,
     check_policy_fits,
     load_model,
@@ -281,7 +284,16 @@ def test_env_kwargs_cannot_replace_config_fields(env_kwargs, message):
 
 
 def test_bad_env_values_write_nothing(tmp_path):
-    for env_kwargs in ({"reward_kwargs": [1]}, {"d_th": "far"}, {"sites_per_part": 6.5}):
+    for env_kwargs in (
+        {"reward_kwargs": [1]},
+        {"d_th": "far"},
+        {"sites_per_part": 6.5},
+        # reward settings are checked when the reward is built, not at the first step
+        {"reward_kwargs": {"n_th": "x"}},
+        {"reward_kwargs": {"correct": "x"}},
+        {"reward_kwargs": {"invalid": 5}},
+        {"reward_kwargs": {"n_th": -5}},
+    ):
         with pytest.raises(ArgumentError):
             train(TrainConfig(**TINY, env_kwargs=env_kwargs), out=tmp_path, progress_bar=False)
     assert list(tmp_path.iterdir()) == []
@@ -509,3 +521,28 @@ def test_a_bad_rollout_state_is_named_and_nothing_is_written(serial_run, tmp_pat
         resume(copy, progress_bar=False)
     assert str(path) in str(info.value)
     assert _contents(copy) == before
+
+
+def test_ctrl_c_stops_between_steps_and_the_run_resumes(tmp_path, monkeypatch):
+    """The first SIGINT stops training after the step it came in (no traceback from
+    wherever Python was), leaves what a kill leaves and puts the handler back."""
+    evaluate = EvaluationCallback.evaluate
+
+    def evaluate_then_ctrl_c(self):
+        keep_going = evaluate(self)
+        if self.num_timesteps == 96:  # after the checkpoint at step 64
+            signal.raise_signal(signal.SIGINT)
+        return keep_going
+
+    monkeypatch.setattr(EvaluationCallback, "evaluate", evaluate_then_ctrl_c)
+    config = TrainConfig(steps=160, masked=True, **TINY)
+    with pytest.raises(TrainingInterrupted, match="continues from step 64") as info:
+        train(config, out=tmp_path, progress_bar=False)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    run = info.value.run_dir
+    assert (info.value.timesteps, info.value.checkpoint) == (97, 64)
+    assert not (run / FINAL_MODEL).exists()
+    monkeypatch.undo()
+    resume(run, progress_bar=False)
+    assert (run / FINAL_MODEL).is_file()
+    assert [row["timesteps"] for row in read_metrics(run)] == [32, 64, 96, 128, 160]

@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from assemblerl.cli_console import (
@@ -71,7 +72,7 @@ def train_command(
     """Train a policy with PPO; writes a run directory (config, metrics, models, logs)."""
     from assemblerl.env.assembly_env import resolve_library
     from assemblerl.experiments import check_furniture
-    from assemblerl.training import TrainConfig, train
+    from assemblerl.training import TrainConfig, TrainingInterrupted, train
     from assemblerl.training import resume as resume_run
 
     try:
@@ -116,7 +117,10 @@ def train_command(
             # a paper name without its folder says which option gives it, as audit does
             check_furniture(config.furniture, resolve_library(config.library))
             run_dir = train(config, out)
-    except (AssemblerlError, ValueError, FileNotFoundError) as exc:
+    except TrainingInterrupted as exc:  # Ctrl-C: one line, and the shell's code for it
+        console.print(f"[yellow]{escape(str(exc))}[/yellow]", soft_wrap=True)
+        raise typer.Exit(130) from None
+    except (AssemblerlError, ValueError, OSError) as exc:  # OSError: e.g. a read-only folder
         _fail(exc)
     _print_summary(run_dir)
 
@@ -171,7 +175,7 @@ def evaluate_command(
         check_policy_fits(policy, env, run_dir / model)
         env.reset(seed=config.seed)
         rows = evaluate_policy(policy, env, episodes=episodes, seed=seed)
-    except (AssemblerlError, ValueError, FileNotFoundError) as exc:
+    except (AssemblerlError, ValueError, OSError) as exc:  # OSError: e.g. a read-only folder
         _fail(exc)
     table = Table(title=f"{config.furniture} / {config.reward} / {config.algorithm}")
     for col in (
@@ -257,7 +261,7 @@ def benchmark_command(
         console.print(f"{len(cells)} cells -> {out} ({backend} backend)")
         start = time.perf_counter()
         results = run_grid(cells, out, base, backend=backend, workers=workers, address=address)
-    except (AssemblerlError, ValueError, FileNotFoundError) as exc:
+    except (AssemblerlError, ValueError, OSError) as exc:  # OSError: e.g. a read-only folder
         _fail(exc)
     skipped = sum(r.skipped for r in results)
     console.print(
@@ -277,6 +281,6 @@ def report_command(
 
     try:
         path = write_report(grid_dir, out)
-    except (AssemblerlError, ValueError, FileNotFoundError) as exc:
+    except (AssemblerlError, ValueError, OSError) as exc:  # OSError: e.g. a read-only folder
         _fail(exc)
     console.print(f"wrote {path}")

@@ -30,6 +30,8 @@ import json
 import math
 import numbers
 import os
+import signal
+import threading
 import time
 import types
 import typing
@@ -85,6 +87,21 @@ METRIC_FIELDS = (
 
 class RunDirectoryError(AssemblerlError, ValueError):
     """A run directory (or a file in it) that cannot be read or resumed."""
+
+
+class TrainingInterrupted(AssemblerlError):
+    """Training stopped by Ctrl-C (SIGINT) between two steps. The run directory is what a
+    killed run leaves (no final model or summary): ``resume`` continues it from its last
+    checkpoint, at step :attr:`checkpoint` (None: no checkpoint yet, so training it again
+    starts over)."""
+
+    def __init__(self, run_dir: Path, timesteps: int, checkpoint: int | None) -> None:
+        self.run_dir, self.timesteps, self.checkpoint = run_dir, timesteps, checkpoint
+        if checkpoint is None:
+            then = "no checkpoint yet: the same command starts it again"
+        else:
+            then = f"`assemblerl train --resume {run_dir}` continues from step {checkpoint}"
+        super().__init__(f"interrupted at step {timesteps} of {run_dir}; {then}")
 
 
 class TrainConfigError(AssemblerlError, ValueError):
@@ -376,9 +393,20 @@ def _fmt(value: float) -> str:
 # --------------------------------------------------------------------------- building
 
 
-def make_env_fn(config: TrainConfig) -> Callable[[], AssemblyEnv]:
+def make_env_fn(config: TrainConfig, worker: bool = False) -> Callable[[], AssemblyEnv]:
+    """A factory of the run's environments; ``worker``: for a subprocess of
+    ``n_envs > 1``, which then ignores Ctrl-C (the terminal sends it to every process of
+    the group; SB3's worker would quit on it, breaking the main process's next step,
+    which stops training itself, see :func:`_stop_on_sigint`)."""
     kwargs = config.env_arguments()
-    return lambda: AssemblyEnv(**kwargs)
+    if not worker:
+        return lambda: AssemblyEnv(**kwargs)
+
+    def in_worker() -> AssemblyEnv:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        return AssemblyEnv(**kwargs)
+
+    return in_worker
 
 
 def make_model(config: TrainConfig, env: Any, run_dir: Path) -> BaseAlgorithm:
@@ -460,7 +488,7 @@ def _vec_env(config: TrainConfig) -> Any:
     # would pass on the one of its own start), as the grid's workers do
     with one_thread_per_worker() if parallel else nullcontext():
         return make_vec_env(
-            make_env_fn(config),
+            make_env_fn(config, worker=parallel),
             n_envs=config.n_envs,
             seed=config.seed,
             vec_env_cls=SubprocVecEnv if parallel else DummyVecEnv,
@@ -499,7 +527,12 @@ class EvaluationCallback(BaseCallback):
     def elapsed(self) -> float:
         return self.state["wall_time"] + time.perf_counter() - self.started
 
+    interrupted = False
+    """Set by Ctrl-C (:func:`_stop_on_sigint`): stop after the current step."""
+
     def _on_step(self) -> bool:
+        if self.interrupted:
+            return False
         steps = self.num_timesteps
         keep_going = True
         if steps >= self._next_eval:
@@ -757,6 +790,31 @@ def _restore_rollout(
         raise RunDirectoryError(f"{path}: does not fit this run: {exc}") from exc
 
 
+@contextmanager
+def _stop_on_sigint(callback: EvaluationCallback) -> Iterator[None]:
+    """The first Ctrl-C asks ``callback`` to stop training after the current step (SB3's
+    ``learn()`` returns when a callback returns False), rather than a KeyboardInterrupt
+    wherever Python happens to be (inside numba's compiled ICP it surfaces as a
+    SystemError with a long traceback); a second Ctrl-C interrupts at once. Only in the
+    main thread, the one place Python lets a signal handler be set."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum: int, frame: Any) -> None:
+        callback.interrupted = True
+        signal.signal(signal.SIGINT, previous)
+
+    previous = signal.getsignal(signal.SIGINT)
+    if previous is None:  # set outside Python: put Python's own back afterwards
+        previous = signal.default_int_handler
+    signal.signal(signal.SIGINT, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def _learn(
     config: TrainConfig,
     run_dir: Path,
@@ -784,13 +842,18 @@ def _learn(
                 # after the restore's checks, so a bad rollout file leaves the run
                 # untouched, and only when there is something left to log
                 model.set_logger(_resumed_logger(model, state["timesteps"]))
-            model.learn(
-                total_timesteps=remaining,
-                callback=callback,
-                reset_num_timesteps=checkpoint is None,
-                tb_log_name=TB_LOG_NAME,
-                progress_bar=progress_bar,
-            )
+            with _stop_on_sigint(callback):
+                model.learn(
+                    total_timesteps=remaining,
+                    callback=callback,
+                    reset_num_timesteps=checkpoint is None,
+                    tb_log_name=TB_LOG_NAME,
+                    progress_bar=progress_bar,
+                )
+            if callback.interrupted:
+                saved = run_dir / CHECKPOINTS / STATE_FILE
+                at = read_json(saved, "the checkpoint")["timesteps"] if saved.exists() else None
+                raise TrainingInterrupted(run_dir, model.num_timesteps, at)
         else:
             # killed between the last checkpoint and the final model: finish without
             # learning (a logger that writes nothing, which learn() would have set up)
