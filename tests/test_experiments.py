@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import socket
 from dataclasses import asdict
 
@@ -13,6 +14,7 @@ from assemblerl.errors import UnknownFurnitureError
 from assemblerl.experiments import (
     Cell,
     GridError,
+    GridInterrupted,
     _ray_session,
     cell_pool,
     make_grid,
@@ -24,7 +26,10 @@ from assemblerl.experiments import (
 from assemblerl.report import write_report
 from assemblerl.training import (
     SUMMARY_KEYS,
+    EvaluationCallback,
     TrainConfig,
+    TrainingInterrupted,
+    defer_sigint,
     one_thread_per_worker,
     read_metrics,
     run_finished,
@@ -267,3 +272,38 @@ def test_an_unreadable_grid_record_is_refused_before_any_work(tmp_path):
     with pytest.raises(GridError, match=r"grid\.json: not a grid record"):
         run_grid(CELLS, grid, BASE)
     assert sorted(p.name for p in grid.iterdir()) == ["grid.json"]
+
+
+def test_ctrl_c_stops_a_grid_and_the_same_call_continues_it(tmp_path, monkeypatch):
+    evaluate = EvaluationCallback.evaluate
+
+    def ctrl_c_in_the_second_cell(self):
+        if self.config.reward == "assemblerl-plus":
+            signal.raise_signal(signal.SIGINT)
+        return evaluate(self)
+
+    monkeypatch.setattr(EvaluationCallback, "evaluate", ctrl_c_in_the_second_cell)
+    with pytest.raises(GridInterrupted, match="1 of 2 cells") as info:
+        run_grid(CELLS, tmp_path, BASE, workers=1)
+    assert (info.value.done, info.value.total) == (1, 2)
+    monkeypatch.undo()
+    results = run_grid(CELLS, tmp_path, BASE, workers=1)
+    assert [r.skipped for r in results] == [True, False]
+    assert all(run_finished(r.run_dir, BASE.steps) for r in results)
+
+
+def test_a_grid_worker_notes_ctrl_c_and_its_training_stops_at_once(tmp_path):
+    """What cell_pool's workers do (defer_sigint): Ctrl-C before a cell's training
+    starts stops it after its first step instead of killing the worker."""
+    from assemblerl import training
+
+    previous = signal.getsignal(signal.SIGINT)
+    try:
+        defer_sigint()
+        signal.raise_signal(signal.SIGINT)  # no KeyboardInterrupt
+        assert training._SIGINT_SEEN.is_set()
+        with pytest.raises(TrainingInterrupted, match=r"at step 1 .*no checkpoint yet"):
+            training.train(CELLS[0].config(BASE), out=tmp_path, progress_bar=False)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        training._SIGINT_SEEN.clear()

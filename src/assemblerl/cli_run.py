@@ -237,6 +237,7 @@ def benchmark_command(
 
     from assemblerl.experiments import (
         PAPER_FURNITURE,
+        GridInterrupted,
         check_cells,
         check_run_options,
         make_grid,
@@ -261,6 +262,9 @@ def benchmark_command(
         console.print(f"{len(cells)} cells -> {out} ({backend} backend)")
         start = time.perf_counter()
         results = run_grid(cells, out, base, backend=backend, workers=workers, address=address)
+    except GridInterrupted as exc:  # Ctrl-C: one line, and the shell's code for it
+        console.print(f"[yellow]{escape(str(exc))}[/yellow]", soft_wrap=True)
+        raise typer.Exit(130) from None
     except (AssemblerlError, ValueError, OSError) as exc:  # OSError: e.g. a read-only folder
         _fail(exc)
     skipped = sum(r.skipped for r in results)

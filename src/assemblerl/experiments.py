@@ -36,8 +36,10 @@ from assemblerl.training import (
     SUMMARY_FILE,
     RunDirectoryError,
     TrainConfig,
+    TrainingInterrupted,
     atomic_write_text,
     config_difference,
+    defer_sigint,
     one_thread_per_worker,
     read_json,
     run_finished,
@@ -56,6 +58,20 @@ PAPER_FURNITURE = tuple(SHORT_NAMES)
 
 BACKENDS = ("local", "ray")
 GRID_FILE = "grid.json"
+
+
+class GridInterrupted(AssemblerlError):
+    """A grid stopped by Ctrl-C: ``done`` of ``total`` cells finished. The same command
+    continues it (finished cells are skipped, interrupted ones resume from their
+    checkpoints)."""
+
+    def __init__(self, grid_dir: Path, done: int, total: int) -> None:
+        self.grid_dir, self.done, self.total = grid_dir, done, total
+        super().__init__(
+            f"interrupted: {done} of {total} cells of {grid_dir} finished; the same command "
+            "continues the grid (finished cells are skipped, the others resume from their "
+            "checkpoints)"
+        )
 
 
 class GridError(AssemblerlError, ValueError):
@@ -316,10 +332,23 @@ def run_grid(
     _write_record(grid_dir, record)
     n = workers if workers is not None else (os.cpu_count() or 1)
     if n == 1:
-        return [run_cell(c, str(grid_dir), base_dict) for c in cells]
+        results: list[CellResult] = []
+        try:
+            for c in cells:
+                results.append(run_cell(c, str(grid_dir), base_dict))
+        except TrainingInterrupted:
+            raise GridInterrupted(grid_dir, len(results), len(cells)) from None
+        return results
     with one_thread_per_worker(), cell_pool(n) as pool:
         futures = [pool.submit(run_cell, c, str(grid_dir), base_dict) for c in cells]
-        return [f.result() for f in futures]
+        try:
+            return [f.result() for f in futures]
+        except (KeyboardInterrupt, TrainingInterrupted):
+            # the workers got the Ctrl-C too (deferred, cell_pool): their runs stop after
+            # the current step; cells not started are dropped
+            pool.shutdown(wait=True, cancel_futures=True)
+            done = sum(f.done() and not f.cancelled() and f.exception() is None for f in futures)
+            raise GridInterrupted(grid_dir, done, len(cells)) from None
 
 
 def cell_pool(workers: int) -> ProcessPoolExecutor:
@@ -331,7 +360,10 @@ def cell_pool(workers: int) -> ProcessPoolExecutor:
     fresh process starts every cell from the same state whatever ran before it; the
     price is one interpreter start and import per cell."""
     return ProcessPoolExecutor(
-        max_workers=workers, mp_context=get_context("spawn"), max_tasks_per_child=1
+        max_workers=workers,
+        mp_context=get_context("spawn"),
+        max_tasks_per_child=1,
+        initializer=defer_sigint,  # Ctrl-C: the main process decides (run_grid)
     )
 
 

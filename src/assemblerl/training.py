@@ -790,13 +790,26 @@ def _restore_rollout(
         raise RunDirectoryError(f"{path}: does not fit this run: {exc}") from exc
 
 
+_SIGINT_SEEN = threading.Event()
+"""Set by :func:`defer_sigint`'s handler: this process got Ctrl-C outside training."""
+
+
+def defer_sigint() -> None:
+    """Make Ctrl-C in this process a note instead of a KeyboardInterrupt (the grid's
+    worker processes: a worker waiting for its next cell would die with a traceback):
+    training that is under way stops after its current step, training that starts
+    later stops after its first (see :func:`_stop_on_sigint`)."""
+    signal.signal(signal.SIGINT, lambda signum, frame: _SIGINT_SEEN.set())
+
+
 @contextmanager
 def _stop_on_sigint(callback: EvaluationCallback) -> Iterator[None]:
     """The first Ctrl-C asks ``callback`` to stop training after the current step (SB3's
     ``learn()`` returns when a callback returns False), rather than a KeyboardInterrupt
     wherever Python happens to be (inside numba's compiled ICP it surfaces as a
-    SystemError with a long traceback); a second Ctrl-C interrupts at once. Only in the
-    main thread, the one place Python lets a signal handler be set."""
+    SystemError with a long traceback); a second Ctrl-C does what it did before (a
+    KeyboardInterrupt, or in a grid worker nothing). Only in the main thread, the one
+    place Python lets a signal handler be set."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -804,6 +817,9 @@ def _stop_on_sigint(callback: EvaluationCallback) -> Iterator[None]:
     def stop(signum: int, frame: Any) -> None:
         callback.interrupted = True
         signal.signal(signal.SIGINT, previous)
+
+    if _SIGINT_SEEN.is_set():  # Ctrl-C came while this (deferring) process set up
+        callback.interrupted = True
 
     previous = signal.getsignal(signal.SIGINT)
     if previous is None:  # set outside Python: put Python's own back afterwards
