@@ -119,6 +119,14 @@ def test_xml_sites_per_part_below_one(library):
         load_mjcf(library / f"{NAME}.xml", sites_per_part=0)
 
 
+@pytest.mark.parametrize("n", [129, 10**20])
+def test_sites_per_part_beyond_what_an_env_takes_is_refused_at_once(n, library):
+    # 10**20 distractor sites per part used to be made, without end
+    for load in (lambda: load_furniture(NAME, library, n), lambda: load_furniture(NAME, None, n)):
+        with pytest.raises(FurnitureValueError, match=rf"sites_per_part={n}, needs 1 to 128"):
+            load()
+
+
 @pytest.mark.parametrize("n", ["0", "-3"])
 @pytest.mark.parametrize("command", ["show", "render", "export"])
 def test_cli_bad_sites_per_part_exits_2(command, n, tmp_path):

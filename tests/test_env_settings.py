@@ -3,6 +3,7 @@ features' cache, official mode's registration following, and rgb_array rendering
 
 from __future__ import annotations
 
+import re
 import warnings
 
 import gymnasium as gym
@@ -67,7 +68,21 @@ def test_overrides_apply_to_a_given_preset():
         ({"max_steps": 2.5}, "max_steps must be an integer, got 2.5"),
         ({"n_points": 3000.0}, "n_points must be an integer"),
         ({"d_th": "1cm"}, "d_th must be a number of metres"),
-        ({"d_th": 0.0}, "needs n_th >= 0, n_points >= 10, d_th > 0"),
+        ({"d_th": 0.0}, "needs n_points >= 10 and d_th > 0"),
+        ({"d_th": -1.0}, "needs n_points >= 10 and d_th > 0"),
+        ({"d_th": float("nan")}, "d_th must be a finite number of metres, got nan"),
+        ({"d_th": float("inf")}, "d_th must be a finite number of metres, got inf"),
+        ({"n_points": 0}, "needs n_points >= 10 and d_th > 0, got n_points=0"),
+        ({"n_points": -5}, "needs n_points >= 10 and d_th > 0, got n_points=-5"),
+        ({"sites_per_part": 10**6}, "sites_per_part=1000000: at most 128"),  # at once
+        ({"sites_per_part": 60}, "5 parts x 60 sites do not fit the 256-d"),
+        ({"reward": None}, "reward must be a name (str), got None"),
+        ({"reward_kwargs": {"n_th": "x"}}, "setting 'n_th' must be a whole number, got 'x'"),
+        ({"encoder": None}, "encoder must be a name (str) or a PartEncoder, got None"),
+        ({"encoder": 5}, "encoder must be a name (str) or a PartEncoder, got 5"),
+        ({"encoder_weights": "w.pt"}, "encoder 'descriptor' takes no weights"),
+        ({"library": 123}, "library must be a folder path, got 123"),
+        ({"seed_part": True}, "seed_part must be a part name or index, got True"),
         (
             {"render_mode": "human"},
             "render_mode 'human' is not supported; valid: None, 'rgb_array'",
@@ -75,7 +90,7 @@ def test_overrides_apply_to_a_given_preset():
     ],
 )
 def test_bad_settings_are_argument_errors_naming_them(kwargs, message):
-    with pytest.raises(ArgumentError, match=message.replace("(", r"\(").replace(".", r"\.")):
+    with pytest.raises(ArgumentError, match=re.escape(message)):
         AssemblyEnv(**{**FAST, **kwargs})
 
 

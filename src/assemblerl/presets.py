@@ -65,6 +65,8 @@ def _check_types(**values: object) -> None:
         if name == "d_th":
             if isinstance(value, bool) or not isinstance(value, (int, float, np.number)):
                 raise ArgumentError(f"d_th must be a number of metres, got {value!r}")
+            if not np.isfinite(value):  # inf would count every point as close enough
+                raise ArgumentError(f"d_th must be a finite number of metres, got {value!r}")
         elif isinstance(value, bool) or not isinstance(value, (int, np.integer)):
             raise ArgumentError(f"{name} must be an integer, got {value!r}")
 
@@ -140,6 +142,9 @@ def derived_preset(
     ``n_th`` is derived for the given ``n_points`` and ``d_th`` (the noise count depends
     on both: at ``d_th`` = 5 mm a perfect table already has thousands of far points)."""
     _check_types(n_points=n_points, d_th=d_th)
+    if (n_points is not None and n_points < 10) or (d_th is not None and not d_th > 0):
+        # the Preset's own check, said before the noise count samples anything
+        raise ArgumentError(f"needs n_points >= 10 and d_th > 0, got {n_points=} and {d_th=}")
     if n_points is None:
         area = sum(p.area for p in furniture.parts)
         n_points = int(np.clip(round(area / SPACING**2, -3), 5000, 10000))

@@ -19,6 +19,7 @@ from assemblerl.assembly.state import AssemblyState, Outcome
 from assemblerl.errors import ArgumentError
 from assemblerl.features.encoders import (
     DEFAULT_WEIGHTS,
+    ENCODERS,
     PartEncoder,
     encoder_factory,
     make_encoder,
@@ -86,7 +87,7 @@ def _encoder_kwargs(name: str, weights: str | os.PathLike[str] | None) -> dict[s
     fixed random initialisation, else a state-dict file."""
     if name != "pointnet2":
         if weights is not None:
-            raise ValueError(f"encoder {name!r} takes no weights (got {weights})")
+            raise ArgumentError(f"encoder {name!r} takes no weights (got {weights})")
         return {}
     if weights is None:
         return {"weights": DEFAULT_WEIGHTS}
@@ -236,6 +237,20 @@ class AssemblyEnv(gym.Env):
             if not isinstance(value, kind):
                 raise ArgumentError(f"{label} must be {expected}, got {value!r}")
         sites_per_part = check_count("sites_per_part", sites_per_part, 1)
+        if 2 * sites_per_part > FEATURE_DIM:  # before any site is made (2 parts at least)
+            raise ArgumentError(
+                f"sites_per_part={sites_per_part}: at most {FEATURE_DIM // 2}, since parts x "
+                f"sites must fit the {FEATURE_DIM}-d one-hot site features"
+            )
+        if not isinstance(encoder, (str, PartEncoder)):
+            raise ArgumentError(
+                f"encoder must be a name (str) or a PartEncoder, got {encoder!r}; valid "
+                f"names: {sorted(ENCODERS)}"
+            )
+        if library is not None and not isinstance(library, (str, os.PathLike)):
+            raise ArgumentError(f"library must be a folder path, got {library!r}")
+        if isinstance(seed_part, (bool, np.bool_)):
+            raise ArgumentError(f"seed_part must be a part name or index, got {seed_part!r}")
         cache_size = check_count("cache_size", cache_size, 0)
         sample_seed = check_count("sample_seed", sample_seed, 0)
         if pose_seed is not None:
@@ -255,7 +270,7 @@ class AssemblyEnv(gym.Env):
         self.render_mode = render_mode
         n, s = self.furniture.n_parts, self.furniture.sites_per_part
         if s * n > FEATURE_DIM:
-            raise ValueError(
+            raise ArgumentError(
                 f"{self.furniture.name}: {n} parts x {s} sites do not fit the {FEATURE_DIM}-d "
                 "one-hot site features"
             )

@@ -12,7 +12,7 @@ from pathlib import Path
 from assemblerl.errors import AssemblerlError, FurnitureFormatError, UnknownFurnitureError
 from assemblerl.furniture import procedural
 from assemblerl.furniture.mjcf import DEFAULT_SITES_PER_PART, load_mjcf
-from assemblerl.furniture.model import Furniture
+from assemblerl.furniture.model import Furniture, check_sites_per_part
 
 DEFAULT_FURNITURE = procedural.DEFAULT_FURNITURE
 
@@ -97,6 +97,7 @@ def load_furniture(
     """
     path = furniture_path(name, library)
     if path is None:
+        sites_per_part = check_sites_per_part(sites_per_part, name)
         furniture = procedural.from_name(name, sites_per_part)
         return furniture if seed is None else furniture.with_seed(seed)
     return load_mjcf(path, sites_per_part=sites_per_part, seed=seed)

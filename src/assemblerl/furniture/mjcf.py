@@ -46,6 +46,7 @@ from assemblerl.furniture.model import (
     FurnitureValueError,
     Part,
     Site,
+    check_sites_per_part,
     largest_part,
     parse_site_name,
 )
@@ -331,15 +332,10 @@ def load_mjcf(
     :param seed: seed part by name or index; default the part with the largest surface area.
     :raises FurnitureFormatError: naming the file and element at fault (or a ``seed``
         that is no part of the file).
-    :raises FurnitureValueError: for ``sites_per_part`` below 1.
+    :raises FurnitureValueError: for ``sites_per_part`` outside 1..MAX_SITES_PER_PART.
     """
     path = Path(path)
-    if isinstance(sites_per_part, bool) or not isinstance(sites_per_part, (int, np.integer)):
-        raise FurnitureValueError(
-            f"{path}: sites_per_part must be an integer, got {sites_per_part!r}"
-        )
-    if sites_per_part < 1:
-        raise FurnitureValueError(f"{path}: sites_per_part={sites_per_part}, needs at least 1")
+    sites_per_part = check_sites_per_part(sites_per_part, path)
     root = _parse(path)
     compiler = root.find("compiler")
     angle = compiler.get("angle", "degree") if compiler is not None else "degree"

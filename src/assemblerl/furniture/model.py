@@ -25,6 +25,27 @@ class FurnitureValueError(AssemblerlError, ValueError):
     the value; it is a ``ValueError`` too, for callers that catch that."""
 
 
+MAX_SITES_PER_PART = 128
+"""The environment's one-hot site features are 256 wide and hold parts x sites of
+them, so a furniture of at least 2 parts takes at most 128 sites per part; more would
+only make distractor sites no environment can use."""
+
+
+def check_sites_per_part(sites_per_part: object, where: object) -> int:
+    """``sites_per_part`` as an int if it is a whole number in 1..MAX_SITES_PER_PART,
+    else :class:`FurnitureValueError` naming ``where`` (a file or a furniture name)."""
+    if isinstance(sites_per_part, bool) or not isinstance(sites_per_part, (int, np.integer)):
+        raise FurnitureValueError(
+            f"{where}: sites_per_part must be an integer, got {sites_per_part!r}"
+        )
+    if not 1 <= sites_per_part <= MAX_SITES_PER_PART:
+        raise FurnitureValueError(
+            f"{where}: sites_per_part={sites_per_part}, needs 1 to {MAX_SITES_PER_PART} "
+            "(the environment's 256-d site features hold parts x sites)"
+        )
+    return int(sites_per_part)
+
+
 class InvalidSeedError(FurnitureValueError, KeyError):
     """A seed part (name or index) that is not a part of the furniture; the message lists
     the valid indices and names. A ``KeyError`` too (an unknown part name used to be one).
