@@ -104,6 +104,9 @@ def test_class_subset_and_bad_arguments():
         Augmentation(scale_range=(1.2, 1.0))
     with pytest.raises(ValueError, match="n_train"):
         PretrainConfig(n_train=0)
+    for lr in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="lr must be a finite number > 0"):
+            PretrainConfig(lr=lr)
 
 
 def test_furniture_parts_are_classified_by_shape():
@@ -230,3 +233,21 @@ def test_batchnorm_recalibration_only_changes_running_statistics(tiny_run):
     assert changed and all("running_" in k or "num_batches" in k for k in changed)
     norms = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm1d)]
     assert all(m.momentum == 0.1 for m in norms)
+
+
+def test_a_diverged_pretraining_writes_nothing(tmp_path):
+    out = tmp_path / "w.pt"
+    with pytest.raises(EncoderWeightsError, match=r"training diverged: .* NaN or inf") as info:
+        pretrain(PretrainConfig(**{**TINY, "lr": 1e30}, seed=5), out, progress=False)
+    assert info.value.path == str(out)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_weights_holding_nan_are_refused_naming_the_entry(tiny_run, tmp_path):
+    state = torch.load(tiny_run[1].weights, weights_only=True)
+    key = next(k for k, v in state.items() if v.is_floating_point())
+    state[key] = torch.full_like(state[key], float("nan"))
+    bad = tmp_path / "nan.pt"
+    torch.save(state, bad)
+    with pytest.raises(EncoderWeightsError, match=f"entry '{key}' holds NaN or inf"):
+        PointNet2Encoder(weights=bad)

@@ -320,6 +320,8 @@ def _read_state_dict(path: Path) -> dict[str, Tensor]:
     for k, v in obj.items():
         if not isinstance(k, str) or not isinstance(v, Tensor):
             raise EncoderWeightsError(path, f"entry {k!r} is not a named tensor")
+        if v.is_floating_point() and not torch.isfinite(v).all():
+            raise EncoderWeightsError(path, f"entry {k!r} holds NaN or inf (a diverged training?)")
         state[k.removeprefix("module.")] = v  # nn.DataParallel prefix
     return state
 

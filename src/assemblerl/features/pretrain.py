@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 
 from assemblerl.errors import AssemblerlError, seed_problem
 from assemblerl.features.encoders import NORMALIZATIONS, normalize_cloud
-from assemblerl.features.pointnet2 import PointNet2, save_encoder_weights
+from assemblerl.features.pointnet2 import EncoderWeightsError, PointNet2, save_encoder_weights
 from assemblerl.features.shapes import (
     SHAPE_CLASSES,
     Augmentation,
@@ -124,8 +124,8 @@ class PretrainConfig:
             raise ValueError(problem)
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
-        if not self.lr > 0.0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if not (self.lr > 0.0 and math.isfinite(self.lr)):
+            raise ValueError(f"lr must be a finite number > 0, got {self.lr}")
         if self.max_points is not None and self.max_points < self.n_points:
             raise ValueError(f"max_points must be >= n_points or None, got {self.max_points}")
         for name in ("bn_points", "eval_points"):
@@ -518,6 +518,13 @@ def _write_outputs(config: PretrainConfig, result: PretrainResult, command: str 
     removed; a failure before the moves (e.g. a full disk) leaves the existing files as
     they were."""
     check_output_path(result.weights)  # again: the paths may have changed while training
+    bad = [k for k, v in result.model.state_dict().items() if not torch.isfinite(v).all()]
+    if bad:  # e.g. a learning rate that diverged: weights no encoder can use
+        raise EncoderWeightsError(
+            result.weights,
+            f"training diverged: {len(bad)} tensors hold NaN or inf (first {bad[0]!r}); "
+            f"nothing written (try a lower lr than {config.lr:g})",
+        )
     with atomic_paths(result.weights, result.record) as (weights, record):
         save_encoder_weights(result.model, weights)  # itself atomic, onto the temp file
         with record.open("w", encoding="utf-8") as fh:
