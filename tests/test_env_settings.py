@@ -97,6 +97,23 @@ def test_bad_settings_are_argument_errors_naming_them(kwargs, message):
 def test_numpy_integers_are_accepted():
     env = AssemblyEnv(**FAST, sites_per_part=np.int64(6), pose_seed=np.int32(3))
     assert env.furniture.sites_per_part == 6 and env.pose_seed == 3
+    first, _ = env.reset(seed=np.int64(4))  # Gymnasium alone refuses numpy integers
+    again, _ = env.reset(seed=4)
+    assert all(np.array_equal(first[k], again[k]) for k in first)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"seed": -1}, "reset seed must be a whole number >= 0 or None, got -1"),
+        ({"seed": 1.5}, "reset seed must be a whole number >= 0 or None, got 1.5"),
+        ({"seed": True}, "reset seed must be a whole number >= 0 or None, got True"),
+        ({"options": 5}, "reset options must be a dict or None, got 5"),
+    ],
+)
+def test_bad_reset_arguments_are_argument_errors(kwargs, message):
+    with pytest.raises(ArgumentError, match=re.escape(message)):
+        AssemblyEnv(**FAST).reset(**kwargs)
 
 
 def test_library_variable_does_not_hide_procedural_names(tmp_path, monkeypatch):

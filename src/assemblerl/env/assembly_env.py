@@ -390,6 +390,13 @@ class AssemblyEnv(gym.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        if isinstance(seed, np.integer):  # as the constructor takes them
+            seed = int(seed)
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
+            # Gymnasium's own error would not say what a seed may be (nor refuse True)
+            raise ArgumentError(f"reset seed must be a whole number >= 0 or None, got {seed!r}")
+        if options is not None and not isinstance(options, dict):
+            raise ArgumentError(f"reset options must be a dict or None, got {options!r}")
         super().reset(seed=seed)
         if self.scatter == "episode":
             self._initial_poses = scatter_poses(self.furniture, self.np_random, self.scatter_config)
