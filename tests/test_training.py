@@ -212,6 +212,9 @@ def test_config_fields_are_checked_by_type_and_range():
         ({"batch_size": 1}, r"batch_size \(1\)"),
         ({"gamma": 1.5}, "gamma=1.5"),
         ({"learning_rate": 0}, "learning_rate=0"),
+        # both crashed mid-run, after the run directory was made
+        ({"clip_range": 1e308}, r"clip_range=1e\+308 .*within float32"),
+        ({"torch_threads": 100000}, "torch_threads=100000 .*torch_threads <= 1024"),
         ({"env_kwargs": {"bogus": 1}}, r"unknown AssemblyEnv arguments \['bogus'\]"),
     ]
     for fields, message in bad:

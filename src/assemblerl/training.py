@@ -122,6 +122,11 @@ _AT_LEAST_ONE = (
 """Integer fields that must be >= 1."""
 
 
+MAX_TORCH_THREADS = 1024
+"""More torch threads than any machine has cores (100000 failed allocating them)."""
+
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
 _ENV_FIELDS = {
     "furniture": "furniture",
     "reward": "reward",
@@ -228,13 +233,21 @@ class TrainConfig:
             "gamma": 0 < self.gamma <= 1,
             "gae_lambda": 0 <= self.gae_lambda <= 1,
             "clip_range": self.clip_range > 0,
+            "torch_threads": self.torch_threads <= MAX_TORCH_THREADS,
         }
+        # PPO computes in float32: a larger number overflows mid-run (clip_range=1e308)
+        big = [f.name for f in dataclasses.fields(self) if f.type in (float, "float")]
+        bounds.update(
+            {n: bounds.get(n, True) and abs(getattr(self, n)) <= FLOAT32_MAX for n in big}
+        )
         bad = [name for name, ok in bounds.items() if not ok]
         if bad:
             raise TrainConfigError(
                 "out of range: "
                 + ", ".join(f"{n}={getattr(self, n)!r}" for n in bad)
-                + " (learning_rate and clip_range > 0, gamma in (0, 1], gae_lambda in [0, 1])"
+                + " (learning_rate and clip_range > 0, gamma in (0, 1], gae_lambda in [0, 1], "
+                + f"torch_threads <= {MAX_TORCH_THREADS}, numbers within float32's "
+                + f"{FLOAT32_MAX:.3g})"
             )
         accepted = set(inspect.signature(AssemblyEnv.__init__).parameters) - {"self"}
         unknown = sorted(set(self.env_kwargs) - accepted)
