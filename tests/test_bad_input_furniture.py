@@ -263,14 +263,67 @@ def test_degenerate_stl_is_rejected_naming_file_mesh_and_body(library):
     assert "mesh 'leg1'" in str(info.value) and "body 'leg1'" in str(info.value)
 
 
-def test_zero_size_primitive_is_rejected(library):
+@pytest.mark.parametrize(
+    "geom",
+    [
+        '<geom type="box" size="0 0 0"/>',
+        '<geom type="box" size="-0.02 -0.02 -0.2"/>',
+        '<geom type="sphere" size="-0.05"/>',
+        '<geom type="cylinder" size="0.02 -0.2"/>',
+        '<geom type="capsule" size="0.02 0"/>',
+    ],
+)
+def test_a_primitive_without_positive_sizes_is_rejected(library, geom):
     tag = _body_tag(library, "leg1")
     text = (library / f"{NAME}.xml").read_text()
     geom_start = text.index("<geom", text.index(tag))
-    geom = text[geom_start : text.index("/>", geom_start) + 2]
-    xml = _edit(library, geom, '<geom type="box" size="0 0 0"/>')
-    with pytest.raises(FurnitureFormatError, match="<body name='leg1'> geometry has zero"):
+    old = text[geom_start : text.index("/>", geom_start) + 2]
+    xml = _edit(library, old, geom)
+    with pytest.raises(FurnitureFormatError, match="needs positive sizes") as info:
         load_mjcf(xml)
+    assert info.value.path == str(xml)
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "needle"),
+    [
+        ('scale="1 1 1"', 'scale="1 0 1"', "scale='1 0 1' gives mesh 'top.stl'"),  # flat
+        ('scale="1 1 1"', 'scale="1e308 1e308 1e308"', "overflow to non-finite coordinates"),
+        ('<body name="top" pos="0.0 0.0 0.4445"', '<body name="top" pos="1e308 0 0"', "overflow"),
+    ],
+)
+def test_degenerate_or_overflowing_geometry_is_an_error_naming_the_file(library, old, new, needle):
+    # each loaded before with at most a scale warning, then failed deep inside numpy,
+    # matplotlib or the encoder (Eigenvalues did not converge), or trained on a flat part
+    xml = _edit(library, old, new)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow warnings on the way either
+        with pytest.raises(FurnitureFormatError, match=re.escape(needle)) as info:
+            load_mjcf(xml)
+    assert info.value.path == str(xml)
+
+
+def test_a_part_built_in_code_is_checked_like_a_loaded_one():
+    leg = generate("table", 0).parts[1]
+    stretched = np.diag([2.0, 2.0, 2.0, 1.0]) @ leg.target_pose
+    with pytest.raises(FurnitureValueError, match="part 'leg1' pose is not a rigid transform"):
+        Part(leg.name, leg.mesh, stretched, leg.sites)
+    flat = leg.mesh.copy()
+    flat.vertices = np.zeros_like(flat.vertices)
+    nan = leg.mesh.copy()
+    nan.vertices = np.full_like(nan.vertices, np.nan)
+    for mesh, needle in [
+        (flat, "mesh surface area is 0"),
+        (nan, "mesh has non-finite vertices"),
+        (None, "mesh must be a trimesh.Trimesh, got NoneType"),
+    ]:
+        with pytest.raises(FurnitureValueError, match=re.escape(f"part 'leg1': {needle}")):
+            Part(leg.name, mesh, leg.target_pose, leg.sites)
+    with pytest.raises(FurnitureValueError, match="sites must be Site objects, got 'a'"):
+        Part(leg.name, leg.mesh, leg.target_pose, ["a"] * 6)
+    site = leg.sites[0]
+    with pytest.raises(FurnitureValueError, match="pose is not a rigid transform"):
+        type(site)(site.name, np.zeros((4, 4)), site.group)
 
 
 # --- 5b. site names, compiler angle, mirrored meshes -------------------------------------

@@ -191,19 +191,29 @@ class _MeshAssets:
                 raise FurnitureFormatError(file, f"cannot read mesh {name!r}: {exc}") from None
             if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
                 raise FurnitureFormatError(file, f"mesh {name!r} ({where}) is empty")
+            if not np.all(np.isfinite(loaded.vertices)) or not np.isfinite(loaded.area):
+                raise FurnitureFormatError(file, f"mesh {name!r} ({where}) has non-finite vertices")
             if not loaded.area > 0.0:
                 raise FurnitureFormatError(
                     file, f"mesh {name!r} ({where}) has zero surface area (degenerate triangles)"
                 )
             mesh = loaded.copy()
-            mesh.vertices = np.asarray(mesh.vertices) * scale
+            with np.errstate(over="ignore", invalid="ignore"):  # said below, naming the scale
+                mesh.vertices = np.asarray(mesh.vertices) * scale
+                area = float(mesh.area)
             if np.prod(np.sign(scale)) < 0:  # mirrored: keep the normals pointing outwards
                 mesh.invert()
-            if not mesh.area > 0.0:
+            if not area > 0.0 or not np.all(scale != 0.0):
                 raise FurnitureFormatError(
                     self.path,
                     f"<mesh name={name!r}> scale='{' '.join(f'{v:g}' for v in scale)}' gives "
-                    f"mesh {file.name!r} ({where}) zero surface area",
+                    f"mesh {file.name!r} ({where}) zero surface area or flattens it",
+                )
+            if not (np.all(np.isfinite(mesh.vertices)) and np.isfinite(area)):
+                raise FurnitureFormatError(
+                    self.path,
+                    f"<mesh name={name!r}> scale='{' '.join(f'{v:g}' for v in scale)}' makes "
+                    f"mesh {file.name!r} ({where}) overflow to non-finite coordinates",
                 )
             self.cache[name] = mesh
         return self.cache[name].copy()
@@ -215,6 +225,12 @@ def _primitive(path: Path, geom: ET.Element) -> trimesh.Trimesh:
     if size is None:
         raise FurnitureFormatError(
             path, f"<geom name={geom.get('name')!r} type={kind!r}> has no size"
+        )
+    if not np.all(size > 0):  # MuJoCo refuses these too
+        raise FurnitureFormatError(
+            path,
+            f"<geom name={geom.get('name')!r} type={kind!r}> size={geom.get('size')!r} needs "
+            "positive sizes",
         )
     if kind == "box":
         return trimesh.creation.box(extents=2 * np.broadcast_to(size, (3,)))
@@ -393,13 +409,21 @@ def load_mjcf(
 
 
 def _warn_if_implausible_size(path: Path, furniture: Furniture) -> None:
-    """:class:`FurnitureScaleWarning` when the assembled furniture does not span
+    """:class:`FurnitureFormatError` when the assembled furniture's coordinates overflow,
+    :class:`FurnitureScaleWarning` when the assembled furniture does not span
     :data:`PLAUSIBLE_SPAN` metres: the rewards' distances are metres, so a file in
     millimetres would load and train with every point counted as misplaced."""
     vertices = np.concatenate(
         [transform_points(part.target_pose, part.mesh.vertices) for part in furniture.parts]
     )
-    span = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+    with np.errstate(over="ignore", invalid="ignore"):
+        span = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+    if not np.all(np.isfinite(vertices)) or not np.isfinite(span):
+        raise FurnitureFormatError(
+            path,
+            "the assembled furniture's coordinates overflow (non-finite); check the "
+            "poses and mesh scales",
+        )
     low, high = PLAUSIBLE_SPAN
     if not low <= span <= high:
         warnings.warn(

@@ -17,6 +17,7 @@ import numpy as np
 import trimesh
 
 from assemblerl.errors import AssemblerlError, UnknownFurnitureError
+from assemblerl.geometry.transforms import is_rigid
 
 
 class FurnitureValueError(AssemblerlError, ValueError):
@@ -78,6 +79,25 @@ def _frozen(array: np.ndarray, shape: tuple[int, ...], what: str) -> np.ndarray:
         raise FurnitureValueError(f"{what} has non-finite entries")
     out.setflags(write=False)
     return out
+
+
+def _check_mesh(mesh: object, what: str) -> None:
+    """:class:`FurnitureValueError` naming ``what`` unless ``mesh`` is a trimesh with
+    faces, finite vertices and a finite, positive surface area (what sampling needs;
+    the MJCF loader says the same of its files with the file's name)."""
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise FurnitureValueError(
+            f"{what}: mesh must be a trimesh.Trimesh, got {type(mesh).__name__}"
+        )
+    if len(mesh.faces) == 0:
+        raise FurnitureValueError(f"{what}: mesh has no faces")
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise FurnitureValueError(f"{what}: mesh has non-finite vertices")
+    area = float(mesh.area)
+    if not (np.isfinite(area) and area > 0.0):
+        raise FurnitureValueError(
+            f"{what}: mesh surface area is {area:g} (needs a finite area > 0)"
+        )
 
 
 SITE_NAME_FORM = "'<group>-<group>,<angles...>,conn_site<N>'"
@@ -152,6 +172,11 @@ class Site:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "pose", _frozen(self.pose, (4, 4), f"site {self.name!r} pose"))
+        if not is_rigid(self.pose):
+            raise FurnitureValueError(
+                f"site {self.name!r} pose is not a rigid transform (orthonormal rotation, det "
+                f"+1, last row 0 0 0 1): {np.round(self.pose, 6).tolist()}"
+            )
 
     @classmethod
     def from_name(cls, name: str, pose: np.ndarray, is_fake: bool | None = None) -> Site:
@@ -188,7 +213,18 @@ class Part:
         object.__setattr__(
             self, "target_pose", _frozen(self.target_pose, (4, 4), f"part {self.name!r} pose")
         )
+        if not is_rigid(self.target_pose):
+            raise FurnitureValueError(
+                f"part {self.name!r} pose is not a rigid transform (orthonormal rotation, "
+                f"det +1, last row 0 0 0 1): {np.round(self.target_pose, 6).tolist()}"
+            )
+        _check_mesh(self.mesh, f"part {self.name!r}")
         object.__setattr__(self, "sites", tuple(self.sites))
+        wrong = [s for s in self.sites if not isinstance(s, Site)]
+        if wrong:
+            raise FurnitureValueError(
+                f"part {self.name!r}: sites must be Site objects, got {wrong[0]!r}"
+            )
         # the MJCF loader checks the same for its files; this covers parts built in code
         # (an exported file with twin site names would not read back)
         dup = _duplicates(s.name for s in self.sites)
