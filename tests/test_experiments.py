@@ -307,3 +307,15 @@ def test_a_grid_worker_notes_ctrl_c_and_its_training_stops_at_once(tmp_path):
     finally:
         signal.signal(signal.SIGINT, previous)
         training._SIGINT_SEEN.clear()
+
+
+def test_a_library_that_is_a_file_or_comes_from_the_variable_says_so(tmp_path, monkeypatch):
+    from assemblerl.experiments import check_furniture
+
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    with pytest.raises(GridError, match=r"'.*afile' is a file, not a folder \(furniture"):
+        check_furniture("proc_table_s0", afile)
+    monkeypatch.setenv("ASSEMBLERL_LIBRARY", str(tmp_path / "nowhere"))
+    with pytest.raises(GridError, match=r"does not exist \(set by the ASSEMBLERL_LIBRARY var"):
+        check_furniture("proc_table_s0", str(tmp_path / "nowhere"))

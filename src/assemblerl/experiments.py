@@ -213,7 +213,10 @@ def check_furniture(name: str, library: str | os.PathLike[str] | None) -> None:
     if not isinstance(name, str) or not name.strip():
         raise GridError(f"furniture names must be non-empty strings, got {name!r}")
     if library is not None and not Path(library).is_dir():
-        raise GridError(f"library folder {str(library)!r} does not exist (furniture {name!r})")
+        what = "is a file, not a folder" if Path(library).exists() else "does not exist"
+        if os.environ.get(LIBRARY_ENV) == str(library):
+            what += f" (set by the {LIBRARY_ENV} variable)"
+        raise GridError(f"library folder {str(library)!r} {what} (furniture {name!r})")
     xml = resolve_name(name, library)
     try:
         if furniture_path(xml, library) is None and not is_procedural_name(xml):
