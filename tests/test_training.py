@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 import signal
 from importlib import metadata
 from pathlib import Path
@@ -549,3 +551,35 @@ def test_ctrl_c_stops_between_steps_and_the_run_resumes(tmp_path, monkeypatch):
     resume(run, progress_bar=False)
     assert (run / FINAL_MODEL).is_file()
     assert [row["timesteps"] for row in read_metrics(run)] == [32, 64, 96, 128, 160]
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        ({"model": "../../elsewhere.zip"}, "'model' must name a file in checkpoints/"),
+        ({"rollout": "/tmp/r.json"}, "'rollout' must name a file in checkpoints/"),
+        ({"wall_time": float("nan")}, "'wall_time' must be a number of seconds >= 0"),
+        ({"wall_time": -1e9}, "'wall_time' must be a number of seconds >= 0"),
+        ({"timesteps": 32}, "'timesteps' is 32, but its model step_64.zip was saved at step 64"),
+        ("tb", "TensorBoard's folder is a file"),
+        ("metrics", "missing, so the rows up to the checkpoint at step 64 would be lost"),
+    ],
+)
+def test_an_edited_or_damaged_checkpoint_is_refused_leaving_the_run(
+    run_dir, tmp_path, edit, message
+):
+    # each was resumed before, e.g. 'timesteps' 32 trained on past the configured steps
+    copy = _copy(run_dir, tmp_path)
+    (copy / FINAL_MODEL).unlink()
+    state_file = copy / CHECKPOINTS / "state.json"
+    if edit == "tb":
+        shutil.rmtree(copy / "tb")
+        (copy / "tb").write_text("x")
+    elif edit == "metrics":
+        (copy / "metrics.csv").unlink()
+    else:
+        state_file.write_text(json.dumps({**json.loads(state_file.read_text()), **edit}))
+    before = _contents(copy)
+    with pytest.raises(RunDirectoryError, match=re.escape(message)):
+        resume(copy, progress_bar=False)
+    assert _contents(copy) == before

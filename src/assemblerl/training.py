@@ -742,6 +742,23 @@ def resume(run_dir: str | os.PathLike[str], progress_bar: bool = True) -> Path:
             f"'timesteps', 'wall_time' and optionally 'best', a list of numbers, "
             f"'rollout', a file name, and 'next_eval', a step): {str(state)[:200]}"
         )
+    for key in ("model", "rollout"):  # names of files in the checkpoints folder
+        name = state.get(key)
+        if name is not None and (Path(name).name != name or name in ("", ".", "..")):
+            raise RunDirectoryError(
+                f"{state_file}: {key!r} must name a file in {CHECKPOINTS}/, got {name!r}"
+            )
+    if not (math.isfinite(state["wall_time"]) and state["wall_time"] >= 0):
+        raise RunDirectoryError(
+            f"{state_file}: 'wall_time' must be a number of seconds >= 0, got {state['wall_time']}"
+        )
+    if (run_dir / "tb").exists() and not (run_dir / "tb").is_dir():
+        raise RunDirectoryError(f"{run_dir / 'tb'}: TensorBoard's folder is a file")
+    if state["timesteps"] >= config.eval_every and not (run_dir / METRICS_FILE).is_file():
+        raise RunDirectoryError(
+            f"{run_dir / METRICS_FILE}: missing, so the rows up to the checkpoint at step "
+            f"{state['timesteps']} would be lost; put it back (or train anew elsewhere)"
+        )
     checkpoint = run_dir / CHECKPOINTS / state["model"]
     # built first, as train() does: a bad argument (e.g. a MODULE:NAME reward whose
     # module is not importable here) is one clear error, not tracebacks of env workers
@@ -860,6 +877,12 @@ def _learn(
             model = make_model(config, env, run_dir)
         else:
             model = load_model(checkpoint, env=env, masked=config.masked)
+            if model.num_timesteps != state["timesteps"]:
+                raise RunDirectoryError(
+                    f"{run_dir / CHECKPOINTS / STATE_FILE}: 'timesteps' is "
+                    f"{state['timesteps']}, but its model {checkpoint.name} was saved at step "
+                    f"{model.num_timesteps}"
+                )
             model.tensorboard_log = str(run_dir / "tb")
         callback = EvaluationCallback(config, run_dir, state, eval_env)
         if checkpoint is not None:
