@@ -102,6 +102,16 @@ def test_numpy_integers_are_accepted():
     assert all(np.array_equal(first[k], again[k]) for k in first)
 
 
+def test_scatter_settings_are_finite_and_not_negative():
+    from assemblerl.env.assembly_env import ScatterConfig
+
+    for field in ("seed_rotation_deg", "seed_offset", "spread"):
+        for value in (float("nan"), float("inf"), -1.0, "far", True):
+            with pytest.raises(ArgumentError, match=f"ScatterConfig.{field} must be a finite"):
+                ScatterConfig(**{field: value})
+    assert ScatterConfig(spread=0, seed_offset=np.float32(0.1)).spread == 0
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [

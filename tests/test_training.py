@@ -262,6 +262,9 @@ def test_bad_metrics_and_checkpoint_state_name_their_file(tmp_path):
         '{"model": "a.zip", "timesteps": "abc", "wall_time": 1.0}',
         '{"model": "a.zip", "timesteps": true, "wall_time": 1.0}',
         '{"model": "a.zip", "timesteps": 64, "wall_time": 1.0, "best": "x"}',
+        '{"model": "a.zip", "timesteps": 64, "wall_time": 1.0, "best": [1, 2, 3, 4, 5, 6]}',
+        '{"model": "a.zip", "timesteps": 64, "wall_time": 1.0, "best": []}',
+        '{"model": "a.zip", "timesteps": 64, "wall_time": 1.0, "best": [0, 0.5, NaN]}',
         '{"model": "a.zip", "timesteps": 64, "wall_time": 1.0, "rollout": 3}',
         '{"model": "a.zip", "timesteps": 64, "wall_time": 1.0, "next_eval": -1}',
     ):

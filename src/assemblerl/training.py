@@ -791,8 +791,11 @@ def _is_count(value: object) -> bool:
 def _is_score(best: object) -> bool:
     if best is None:
         return True
-    return isinstance(best, list) and all(
-        isinstance(v, (int, float)) and not isinstance(v, bool) for v in best
+    return (  # (sr_a, sr_con, episode reward), as EvaluationCallback.evaluate keeps it
+        isinstance(best, list)
+        and len(best) == 3
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in best)
+        and all(math.isfinite(v) for v in best)
     )
 
 

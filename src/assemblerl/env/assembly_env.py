@@ -56,6 +56,15 @@ class ScatterConfig:
     seed_offset: float = 0.2
     spread: float = 1.0
 
+    def __post_init__(self) -> None:
+        for name in ("seed_rotation_deg", "seed_offset", "spread"):
+            value = getattr(self, name)
+            number = isinstance(value, (int, float, np.number)) and not isinstance(value, bool)
+            if not (number and np.isfinite(value) and value >= 0):
+                raise ArgumentError(
+                    f"ScatterConfig.{name} must be a finite number >= 0, got {value!r}"
+                )
+
 
 def scatter_poses(
     furniture: Furniture, rng: np.random.Generator, config: ScatterConfig = ScatterConfig()
