@@ -500,6 +500,10 @@ def test_a_checkpoint_of_an_older_version_resumes_from_fresh_episodes(run_dir, t
         ("poses", r"initial poses of shape \(2, 4, 4\)"),
         ("action", "out of range"),
         ("random", "not the random generators' states"),
+        # these three were taken as they were (1.7 as action 1)
+        ("float action", "actions must be whole numbers, got 1.7"),
+        ("zero poses", "initial pose 0 is not a rigid transform"),
+        ("nan reward", "monitor_rewards hold NaN or inf"),
     ],
 )
 def test_a_bad_rollout_state_is_named_and_nothing_is_written(serial_run, tmp_path, edit, message):
@@ -522,6 +526,14 @@ def test_a_bad_rollout_state_is_named_and_nothing_is_written(serial_run, tmp_pat
             data["envs"][0]["actions"] = [10**6]
         elif edit == "random":
             data["random"]["numpy"][1] = [1, 2]
+        elif edit == "float action":
+            data["envs"][0]["actions"] = [1.7]
+        elif edit == "zero poses":
+            data["envs"][0]["initial_poses"] = np.zeros_like(
+                data["envs"][0]["initial_poses"]
+            ).tolist()
+        elif edit == "nan reward":
+            data["monitor_rewards"] = [[float("nan")]]
         path.write_text(json.dumps(data))
     (copy / FINAL_MODEL).unlink()
     before = _contents(copy)

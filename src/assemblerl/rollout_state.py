@@ -22,6 +22,7 @@ and the ``cache_hit_rate`` column see it.
 
 from __future__ import annotations
 
+import math
 import random
 from typing import Any
 
@@ -108,6 +109,8 @@ def restore(model: BaseAlgorithm, eval_env: AssemblyEnv, data: dict[str, Any]) -
         raise ArgumentError(
             f"rollout state: monitor_rewards not lists of numbers: {exc!r}"
         ) from exc
+    if not all(math.isfinite(r) for episode in rewards for r in episode):  # "NaN" floats
+        raise ArgumentError("rollout state: monitor_rewards hold NaN or inf")
     for record in records:
         eval_env.restore_episode(record)
     eval_env.restore_episode(data["eval_env"])

@@ -29,7 +29,7 @@ from assemblerl.furniture.library import load_furniture
 from assemblerl.furniture.model import Furniture
 from assemblerl.furniture.procedural import DEFAULT_FURNITURE
 from assemblerl.geometry.icp import ICPConfig
-from assemblerl.geometry.transforms import make_pose
+from assemblerl.geometry.transforms import is_rigid, make_pose
 from assemblerl.groundtruth import GroundTruth
 from assemblerl.presets import Preset, preset_for, resolve_name, with_overrides
 from assemblerl.reward import StepContext, make_reward
@@ -445,7 +445,10 @@ class AssemblyEnv(gym.Env):
         shape = (self.furniture.n_parts, 4, 4)
         try:
             poses = np.asarray(record["initial_poses"], dtype=float)
-            actions = [int(a) for a in record["actions"]]
+            actions = list(record["actions"])
+            wrong = [a for a in actions if isinstance(a, bool) or not isinstance(a, int)]
+            if wrong:  # int() would take 1.7 as 1 and True as 1
+                raise ValueError(f"actions must be whole numbers, got {wrong[0]!r}")
             generator = type(self.np_random.bit_generator)()
             generator.state = record["np_random"]  # checked before anything changes
         except (KeyError, IndexError, TypeError, ValueError, OverflowError) as exc:
@@ -456,6 +459,9 @@ class AssemblyEnv(gym.Env):
                 f"episode record: initial poses of shape {poses.shape} (finite: "
                 f"{finite}), expected finite {shape}"
             )
+        bad = [i for i, pose in enumerate(poses) if not is_rigid(pose)]
+        if bad:
+            raise ArgumentError(f"episode record: initial pose {bad[0]} is not a rigid transform")
         self._initial_poses = poses
         self._begin_episode()
         for i, action in enumerate(actions):
