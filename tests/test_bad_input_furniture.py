@@ -682,3 +682,10 @@ def test_another_euler_sequence_is_an_error(library):
     _edit(library, "<asset>", '<compiler eulerseq="zyx" />\n  <asset>')
     with pytest.raises(FurnitureFormatError, match="eulerseq='zyx'"):
         load_mjcf(library / f"{NAME}.xml")
+
+
+def test_a_connection_site_outside_every_body_is_an_error(library):
+    site = '<site name="table-leg,0,90,conn_site9" pos="0 0 0" size="0.01"/>'
+    xml = _edit(library, "<worldbody>", "<worldbody>" + site)
+    with pytest.raises(FurnitureFormatError, match="'table-leg,0,90,conn_site9' sits in"):
+        load_mjcf(xml)

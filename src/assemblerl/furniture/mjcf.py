@@ -190,7 +190,9 @@ class _MeshAssets:
             except Exception as exc:  # trimesh raises many kinds on corrupt files
                 raise FurnitureFormatError(file, f"cannot read mesh {name!r}: {exc}") from None
             if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
-                raise FurnitureFormatError(file, f"mesh {name!r} ({where}) is empty")
+                raise FurnitureFormatError(
+                    file, f"mesh {name!r} ({where}) is empty (no valid triangles read)"
+                )
             if not np.all(np.isfinite(loaded.vertices)) or not np.isfinite(loaded.area):
                 raise FurnitureFormatError(file, f"mesh {name!r} ({where}) has non-finite vertices")
             if not loaded.area > 0.0:
@@ -367,6 +369,15 @@ def load_mjcf(
         )
     assets = _MeshAssets(path, root)
     name = root.get("model") or path.stem
+    loose = [
+        site.get("name")
+        for site in root.find("worldbody").findall("site")
+        if "conn_site" in (site.get("name") or "")
+    ]
+    if loose:  # no part carries it, so it was silently lost
+        raise FurnitureFormatError(
+            path, f"connection site {loose[0]!r} sits in <worldbody>, not in a part's <body>"
+        )
     parts: list[Part] = []
     for body, pose in _walk_bodies(root.find("worldbody"), np.eye(4), path, degrees):
         body_name = body.get("name")
