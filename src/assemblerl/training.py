@@ -408,9 +408,9 @@ def _fmt(value: float) -> str:
 
 def make_env_fn(config: TrainConfig, worker: bool = False) -> Callable[[], AssemblyEnv]:
     """A factory of the run's environments; ``worker``: for a subprocess of
-    ``n_envs > 1``, which then ignores Ctrl-C (the terminal sends it to every process of
-    the group; SB3's worker would quit on it, breaking the main process's next step,
-    which stops training itself, see :func:`_stop_on_sigint`)."""
+    ``n_envs > 1``, which then ignores Ctrl-C. The terminal sends it to every process of
+    the group, and SB3's worker quits on it, so the main process's next step would fail;
+    the main process stops training itself instead (:func:`_stop_on_sigint`)."""
     kwargs = config.env_arguments()
     if not worker:
         return lambda: AssemblyEnv(**kwargs)
