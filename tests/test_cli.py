@@ -128,3 +128,12 @@ def test_train_n_points_below_one_names_the_setting(tmp_path, n):
     _exits_2(
         ["train", "--n-points", n, "--steps", "1", "--out", str(tmp_path)], "n_points must be >= 1"
     )
+
+
+@needs_shared
+def test_library_commands_read_the_library_variable_as_train_does(monkeypatch):
+    monkeypatch.setenv("ASSEMBLERL_LIBRARY", str(PAPER))
+    listed = CliRunner().invoke(app, ["library", "list"])
+    assert listed.exit_code == 0 and "table_lack_0825" in listed.output
+    shown = CliRunner().invoke(app, ["library", "show", "lack", "--no-count"])
+    assert shown.exit_code == 0 and "seed part: 4_part4" in shown.output

@@ -45,7 +45,9 @@ def _main() -> None:
 LibraryOpt = Annotated[
     OptionalPath,
     typer.Option(
-        "--library", "-l", help="Folder of IKEA-format XMLs (default: procedural library)."
+        "--library",
+        "-l",
+        help="Folder of IKEA-format XMLs (default: $ASSEMBLERL_LIBRARY, else procedural).",
     ),
 ]
 SitesOpt = Annotated[
@@ -56,8 +58,10 @@ SitesOpt = Annotated[
 def _load(name: str, library: Path | None, sites_per_part: int):
     """The furniture ``name`` (a short paper name such as ``lack`` too, as the env and
     ``train`` accept), or exit 2 with a one-line error."""
+    from assemblerl.env.assembly_env import resolve_library
     from assemblerl.presets import resolve_name
 
+    library = resolve_library(library)  # ASSEMBLERL_LIBRARY too, as train and the env read it
     resolved = resolve_name(name, library)
     try:
         return load_furniture(resolved, library, sites_per_part)
@@ -78,6 +82,9 @@ def _seed_value(seed: str) -> int | str:
 @library_app.command("list")
 def library_list(library: LibraryOpt = None) -> None:
     """List the furniture of a library."""
+    from assemblerl.env.assembly_env import resolve_library
+
+    library = resolve_library(library)  # ASSEMBLERL_LIBRARY too, as the other commands
     try:
         names = list_furniture(library)
     except (AssemblerlError, FileNotFoundError) as exc:
