@@ -287,9 +287,14 @@ def test_ctrl_c_stops_a_grid_and_the_same_call_continues_it(tmp_path, monkeypatc
         run_grid(CELLS, tmp_path, BASE, workers=1)
     assert (info.value.done, info.value.total) == (1, 2)
     monkeypatch.undo()
-    results = run_grid(CELLS, tmp_path, BASE, workers=1)
+    results = run_grid(CELLS, tmp_path, BASE, workers=2)  # the finished one read here
     assert [r.skipped for r in results] == [True, False]
     assert all(run_finished(r.run_dir, BASE.steps) for r in results)
+    # a finished grid is read without starting a worker process per cell
+    monkeypatch.setattr("assemblerl.experiments.cell_pool", lambda n: pytest.fail("a pool"))
+    again = run_grid(CELLS, tmp_path, BASE, workers=2)
+    assert [r.skipped for r in again] == [True, True]
+    assert [r.summary for r in again] == [r.summary for r in results]
 
 
 def test_a_grid_worker_notes_ctrl_c_and_its_training_stops_at_once(tmp_path):

@@ -181,6 +181,15 @@ def cell_dir(grid_dir: Path, cell: Cell, base: TrainConfig) -> Path:
     return Path(grid_dir) / cell.config(base).run_name()
 
 
+def _finished_cell(cell: Cell, grid_dir: Path, base: TrainConfig) -> CellResult | None:
+    """The result of a cell that already finished, read in this process (a worker
+    process per cell costs an interpreter start and the imports), else None."""
+    run_dir = cell_dir(grid_dir, cell, base)
+    if not run_finished(run_dir, cell.config(base).steps):
+        return None
+    return CellResult(cell, str(run_dir), True, json.loads((run_dir / SUMMARY_FILE).read_text()))
+
+
 def run_cell(cell: Cell, grid_dir: str, base: dict[str, Any]) -> CellResult:
     """Train one cell unless it already finished (top-level: picklable for workers)."""
     config = cell.config(TrainConfig(**base))
@@ -342,15 +351,25 @@ def run_grid(
         except TrainingInterrupted:
             raise GridInterrupted(grid_dir, len(results), len(cells)) from None
         return results
+    finished = {i: _finished_cell(c, grid_dir, base) for i, c in enumerate(cells)}
+    todo = [i for i, result in finished.items() if result is None]
+    if not todo:  # a rerun of a finished grid: no worker process to start per cell
+        return [finished[i] for i in range(len(cells))]  # type: ignore[misc]
     with one_thread_per_worker(), cell_pool(n) as pool:
-        futures = [pool.submit(run_cell, c, str(grid_dir), base_dict) for c in cells]
+        futures = [
+            pool.submit(run_cell, c, str(grid_dir), base_dict) if finished[i] is None else None
+            for i, c in enumerate(cells)
+        ]
         try:
-            return [f.result() for f in futures]
+            return [f.result() if f is not None else finished[i] for i, f in enumerate(futures)]
         except (KeyboardInterrupt, TrainingInterrupted):
             # the workers got the Ctrl-C too (deferred, cell_pool): their runs stop after
             # the current step; cells not started are dropped
             pool.shutdown(wait=True, cancel_futures=True)
-            done = sum(f.done() and not f.cancelled() and f.exception() is None for f in futures)
+            done = sum(
+                f is None or (f.done() and not f.cancelled() and f.exception() is None)
+                for f in futures
+            )
             raise GridInterrupted(grid_dir, done, len(cells)) from None
 
 
