@@ -40,15 +40,20 @@ STEP_COLUMNS = (
 def audit_command(
     furniture: Annotated[
         OptionalNames,
-        typer.Argument(help="Furniture names (short paper names need --library)."),
+        typer.Argument(
+            help=f"Furniture names (short paper names need --library; default {DEFAULT_FURNITURE})."
+        ),
     ] = None,
     reward: Annotated[
         OptionalNames,
-        typer.Option(help="Rewards (repeat; MODULE:NAME for one of your own)."),
+        typer.Option(
+            help="Rewards (repeat; MODULE:NAME for one of your own; default assemblerl and "
+            "assemblerl-plus)."
+        ),
     ] = None,
     registration: Annotated[
         OptionalNames,
-        typer.Option(help="robust, official or global (repeat)."),
+        typer.Option(help="robust, official or global (repeat; default robust)."),
     ] = None,
     library: Annotated[
         OptionalPath,

@@ -50,7 +50,8 @@ def import_spec(spec: str, kind: str) -> tuple[str | None, str]:
             raise ArgumentError(
                 f"{kind} {spec!r}: cannot import module {module!r} ({exc}); it must be "
                 "installed or on PYTHONPATH (the assemblerl command does not add the "
-                "current folder: run PYTHONPATH=. assemblerl ...)"
+                f"current folder: run PYTHONPATH=FOLDER assemblerl ..., FOLDER holding "
+                f"{missing.replace('.', '/')}.py or its package)"
             ) from None
     return module, name
 
