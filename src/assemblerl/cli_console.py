@@ -29,6 +29,13 @@ def fail(exc: Exception | str) -> NoReturn:
     raise typer.Exit(2)
 
 
+def interrupted(exc: Exception) -> NoReturn:
+    """Print what a Ctrl-C stopped (one line: where, and how to go on) and exit with
+    130, the shell's code for an interrupt."""
+    console.print(f"[yellow]{escape(str(exc))}[/yellow]", soft_wrap=True)
+    raise typer.Exit(130) from None
+
+
 _PYTHON_SHOWWARNING = warnings.showwarning
 
 

@@ -6,7 +6,6 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.markup import escape
 from rich.table import Table
 
 from assemblerl.cli_console import (
@@ -17,6 +16,7 @@ from assemblerl.cli_console import (
     console,
 )
 from assemblerl.cli_console import fail as _fail
+from assemblerl.cli_console import interrupted as _interrupted
 from assemblerl.errors import AssemblerlError, seed_problem
 from assemblerl.furniture.procedural import DEFAULT_FURNITURE
 
@@ -117,9 +117,8 @@ def train_command(
             # a paper name without its folder says which option gives it, as audit does
             check_furniture(config.furniture, resolve_library(config.library))
             run_dir = train(config, out)
-    except TrainingInterrupted as exc:  # Ctrl-C: one line, and the shell's code for it
-        console.print(f"[yellow]{escape(str(exc))}[/yellow]", soft_wrap=True)
-        raise typer.Exit(130) from None
+    except TrainingInterrupted as exc:  # Ctrl-C
+        _interrupted(exc)
     except (AssemblerlError, ValueError, OSError) as exc:  # OSError: e.g. a read-only folder
         _fail(exc)
     _print_summary(run_dir)
@@ -262,9 +261,8 @@ def benchmark_command(
         console.print(f"{len(cells)} cells -> {out} ({backend} backend)")
         start = time.perf_counter()
         results = run_grid(cells, out, base, backend=backend, workers=workers, address=address)
-    except GridInterrupted as exc:  # Ctrl-C: one line, and the shell's code for it
-        console.print(f"[yellow]{escape(str(exc))}[/yellow]", soft_wrap=True)
-        raise typer.Exit(130) from None
+    except GridInterrupted as exc:  # Ctrl-C
+        _interrupted(exc)
     except (AssemblerlError, ValueError, OSError) as exc:  # OSError: e.g. a read-only folder
         _fail(exc)
     skipped = sum(r.skipped for r in results)

@@ -181,24 +181,28 @@ def cell_dir(grid_dir: Path, cell: Cell, base: TrainConfig) -> Path:
     return Path(grid_dir) / cell.config(base).run_name()
 
 
+def _cell_result(cell: Cell, run_dir: Path, skipped: bool) -> CellResult:
+    return CellResult(cell, str(run_dir), skipped, json.loads((run_dir / SUMMARY_FILE).read_text()))
+
+
 def _finished_cell(cell: Cell, grid_dir: Path, base: TrainConfig) -> CellResult | None:
     """The result of a cell that already finished, read in this process (a worker
     process per cell costs an interpreter start and the imports), else None."""
     run_dir = cell_dir(grid_dir, cell, base)
     if not run_finished(run_dir, cell.config(base).steps):
         return None
-    return CellResult(cell, str(run_dir), True, json.loads((run_dir / SUMMARY_FILE).read_text()))
+    return _cell_result(cell, run_dir, skipped=True)
 
 
 def run_cell(cell: Cell, grid_dir: str, base: dict[str, Any]) -> CellResult:
     """Train one cell unless it already finished (top-level: picklable for workers)."""
-    config = cell.config(TrainConfig(**base))
-    run_dir = cell_dir(Path(grid_dir), cell, TrainConfig(**base))
-    skipped = run_finished(run_dir, config.steps)
-    if not skipped:
-        train(config, run_dir=run_dir, progress_bar=False)
-    summary = json.loads((run_dir / SUMMARY_FILE).read_text())
-    return CellResult(cell, str(run_dir), skipped, summary)
+    config = TrainConfig(**base)
+    finished = _finished_cell(cell, Path(grid_dir), config)
+    if finished is not None:
+        return finished
+    run_dir = cell_dir(Path(grid_dir), cell, config)
+    train(cell.config(config), run_dir=run_dir, progress_bar=False)
+    return _cell_result(cell, run_dir, skipped=False)
 
 
 def check_run_options(

@@ -236,7 +236,7 @@ class TrainConfig:
             "torch_threads": self.torch_threads <= MAX_TORCH_THREADS,
         }
         # PPO computes in float32: a larger number overflows mid-run (clip_range=1e308)
-        big = [f.name for f in dataclasses.fields(self) if f.type in (float, "float")]
+        big = [name for name, hint in hints.items() if hint is float]
         bounds.update(
             {n: bounds.get(n, True) and abs(getattr(self, n)) <= FLOAT32_MAX for n in big}
         )

@@ -26,7 +26,7 @@ from assemblerl.features.encoders import (
 )
 from assemblerl.features.parts import part_features
 from assemblerl.furniture.library import load_furniture
-from assemblerl.furniture.model import Furniture
+from assemblerl.furniture.model import MAX_SITES_PER_PART, Furniture
 from assemblerl.furniture.procedural import DEFAULT_FURNITURE
 from assemblerl.geometry.icp import ICPConfig
 from assemblerl.geometry.transforms import is_rigid, make_pose
@@ -246,9 +246,9 @@ class AssemblyEnv(gym.Env):
             if not isinstance(value, kind):
                 raise ArgumentError(f"{label} must be {expected}, got {value!r}")
         sites_per_part = check_count("sites_per_part", sites_per_part, 1)
-        if 2 * sites_per_part > FEATURE_DIM:  # before any site is made (2 parts at least)
+        if sites_per_part > MAX_SITES_PER_PART:  # before any site is made
             raise ArgumentError(
-                f"sites_per_part={sites_per_part}: at most {FEATURE_DIM // 2}, since parts x "
+                f"sites_per_part={sites_per_part}: at most {MAX_SITES_PER_PART}, since parts x "
                 f"sites must fit the {FEATURE_DIM}-d one-hot site features"
             )
         if not isinstance(encoder, (str, PartEncoder)):

@@ -81,6 +81,14 @@ def _frozen(array: np.ndarray, shape: tuple[int, ...], what: str) -> np.ndarray:
     return out
 
 
+def _check_rigid(pose: np.ndarray, what: str) -> None:
+    if not is_rigid(pose):
+        raise FurnitureValueError(
+            f"{what} is not a rigid transform (orthonormal rotation, det +1, last row "
+            f"0 0 0 1): {np.round(pose, 6).tolist()}"
+        )
+
+
 def _check_mesh(mesh: object, what: str) -> None:
     """:class:`FurnitureValueError` naming ``what`` unless ``mesh`` is a trimesh with
     faces, finite vertices and a finite, positive surface area (what sampling needs;
@@ -172,11 +180,7 @@ class Site:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "pose", _frozen(self.pose, (4, 4), f"site {self.name!r} pose"))
-        if not is_rigid(self.pose):
-            raise FurnitureValueError(
-                f"site {self.name!r} pose is not a rigid transform (orthonormal rotation, det "
-                f"+1, last row 0 0 0 1): {np.round(self.pose, 6).tolist()}"
-            )
+        _check_rigid(self.pose, f"site {self.name!r} pose")
 
     @classmethod
     def from_name(cls, name: str, pose: np.ndarray, is_fake: bool | None = None) -> Site:
@@ -213,11 +217,7 @@ class Part:
         object.__setattr__(
             self, "target_pose", _frozen(self.target_pose, (4, 4), f"part {self.name!r} pose")
         )
-        if not is_rigid(self.target_pose):
-            raise FurnitureValueError(
-                f"part {self.name!r} pose is not a rigid transform (orthonormal rotation, "
-                f"det +1, last row 0 0 0 1): {np.round(self.target_pose, 6).tolist()}"
-            )
+        _check_rigid(self.target_pose, f"part {self.name!r} pose")
         _check_mesh(self.mesh, f"part {self.name!r}")
         object.__setattr__(self, "sites", tuple(self.sites))
         wrong = [s for s in self.sites if not isinstance(s, Site)]
