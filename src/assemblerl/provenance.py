@@ -75,6 +75,17 @@ def cpu_model() -> str:
     return _cpuinfo("model name") or platform.processor() or platform.machine()
 
 
+def cpu_id() -> str | None:
+    """Vendor, family, model and stepping (``/proc/cpuinfo``; None elsewhere): the model
+    name of a virtual machine's CPU is often only "AMD EPYC", which names no generation,
+    and MKL picks its kernels by the generation."""
+    fields = [_cpuinfo(f) for f in ("vendor_id", "cpu family", "model", "stepping")]
+    if any(f is None for f in fields):
+        return None
+    vendor, family, model, stepping = fields
+    return f"{vendor} family {family} model {model} stepping {stepping}"
+
+
 def cpu_vector_flags() -> list[str] | None:
     """Which of :data:`VECTOR_FLAGS` the CPU has (None where ``/proc/cpuinfo`` is not)."""
     flags = _cpuinfo("flags")
@@ -118,6 +129,7 @@ def environment_record() -> dict[str, Any]:
         "python": sys.version.split()[0],
         "platform": platform.platform(),
         "cpu": cpu_model(),
+        "cpu_id": cpu_id(),
         "cpu_vector_flags": cpu_vector_flags(),
         "cpu_count": os.cpu_count(),
         "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),

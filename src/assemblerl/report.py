@@ -433,6 +433,10 @@ def _environment_of(run_dir: Path) -> dict[str, Any] | None:
     return data[0]
 
 
+def _bracketed(text: object) -> str:
+    return f" [{text}]" if text else ""
+
+
 def _environments(records: list[RunRecord]) -> str:
     """Where the runs ran, one row per distinct machine and software stack: policies
     trained on other vector paths or package versions need not agree (see
@@ -452,7 +456,7 @@ def _environments(records: list[RunRecord]) -> str:
             shown += "+dirty"
         key = (
             shown,
-            f"{env.get('cpu', '?')} ({' '.join(flags)})",
+            f"{env.get('cpu', '?')}{_bracketed(env.get('cpu_id'))} ({' '.join(flags)})",
             str(env.get("torch_cpu_capability", "?")),
             ", ".join(f"{k}={v}" for k, v in sorted((env.get("variables") or {}).items())) or "-",
             versions,
