@@ -21,9 +21,11 @@ counts of correct action sequences from the paper's seed part (its preset), see
 ``--seed-rule area`` counts from the largest part instead of the preset's seed (Liden's
 row in the README: ``--seed-rule area --no-assemblies shelf_liden_0922``; from its preset
 seed ``9_part9`` the search does not finish in half an hour). ``--time-limit S`` gives
-each count S seconds; a cell past it reads ``stopped (N nodes)``, the placement nodes
-built by then (the cheaper ``real sites`` and ``label`` counts often finish when the
-others do not).
+each count S seconds (default 120, as ``assemblerl library show --count-limit``; 0 lets
+every count run to its end); a cell past it reads ``stopped (N nodes)``, the placement
+nodes built by then (the cheaper ``real sites`` and ``label`` counts often finish when
+the others do not). So the default run ends: its Liden row, from ``9_part9``, says how far
+each count got.
 ``--all`` counts every furniture of ``--library``, ``--sites-per-part`` pads with
 generated distractors (the IKEA originals: ``--library ../shared/furniture/ikea --all
 --sites-per-part 10 --time-limit 20 --no-assemblies``); a furniture with generated
@@ -77,7 +79,7 @@ def main() -> None:
     parser.add_argument(
         "--time-limit",
         type=float,
-        default=0.0,
+        default=120.0,
         help="seconds each count may take (0: no limit); past it the cell says how far "
         "the search got",
     )

@@ -79,7 +79,8 @@ def test_local_and_ray_backends_agree_and_reruns_skip(tmp_path):
     assert [r.cell for r in ray] == CELLS
     assert _metrics(local) == _metrics(ray)  # same seeds, same runs, whatever the backend
     report = write_report(tmp_path / "local").read_text()
-    assert "9/11" in report and "34/44" in report  # the paper's numbers beside ours
+    # one furniture is not the paper's 11: its figures follow the table, not beside ours
+    assert "| 9/11 |" not in report and "assemblerl 9/11, 34/44" in report
     assert "proc_stool_s1" in report and "assemblerl-plus" in report
     for name in ("results.csv", "curves.png", "rewards.png"):
         assert (tmp_path / "local" / name).stat().st_size > 0
@@ -324,3 +325,19 @@ def test_a_library_that_is_a_file_or_comes_from_the_variable_says_so(tmp_path, m
     monkeypatch.setenv("ASSEMBLERL_LIBRARY", str(tmp_path / "nowhere"))
     with pytest.raises(GridError, match=r"does not exist \(set by the ASSEMBLERL_LIBRARY var"):
         check_furniture("proc_table_s0", str(tmp_path / "nowhere"))
+
+
+def test_paper_figures_stand_beside_ours_only_on_the_papers_11_furniture(tmp_path):
+    from assemblerl.report import PAPER_TABLE1, PAPER_TABLE2, RunRecord, _reward_table
+
+    def record(furniture, reward):
+        n = PAPER_TABLE1[furniture][0] if furniture in PAPER_TABLE1 else 4
+        return RunRecord(furniture, reward, 0, n, 1.0, 1.0, 64, 1.0, None, None, tmp_path)
+
+    eleven = [record(f, "cd") for f in PAPER_TABLE1] + [record("lack", "cor")]
+    table = _reward_table(eleven, ["cd", "cor"], PAPER_TABLE2)
+    cd_row = next(line for line in table.splitlines() if line.startswith("| cd |"))
+    assert "| 11.0 ± 0.0 / 11 | 2/11 | 44.0 ± 0.0 / 44 | 15/44 |" in cd_row
+    cor_row = next(line for line in table.splitlines() if line.startswith("| cor |"))
+    assert "| 1.0 ± 0.0 / 1 | - | 4.0 ± 0.0 / 4 | - |" in cor_row
+    assert table.rstrip().endswith("beside ours: cor 4/11, 20/44.")

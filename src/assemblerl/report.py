@@ -205,6 +205,7 @@ def reward_rows(records: list[RunRecord], rewards) -> list[dict]:
                 "reward": reward,
                 "seeds": len(per_seed),
                 "furniture": len(furniture),
+                "furniture_names": furniture,
                 "connections": n_conn,
                 "sr_a": [sum(r.sr_a for r in runs) for runs in per_seed.values()],
                 "sr_con": [sum(r.connections for r in runs) for runs in per_seed.values()],
@@ -214,16 +215,28 @@ def reward_rows(records: list[RunRecord], rewards) -> list[dict]:
 
 
 def _reward_table(records, rewards, paper) -> str:
+    """One row per reward; the paper's SR_a / SR_con beside ours only where the reward ran
+    on the paper's 11 furniture (sums over other furniture are not comparable), else they
+    follow the table as a reference."""
     out = io.StringIO()
     out.write("| reward | SR_a (ours) | SR_a (paper) | SR_con (ours) | SR_con (paper) | seeds |\n")
     out.write("|---|---|---|---|---|---|\n")
+    apart = []
     for row in reward_rows(records, rewards):
         p = paper.get(row["reward"])
-        paper_a = f"{p[0]}/11" if p else "-"
-        paper_c = f"{p[1]}/44" if p else "-"
+        paper_a = paper_c = "-"
+        if p and set(row["furniture_names"]) == set(PAPER_TABLE1):
+            paper_a, paper_c = f"{p[0]}/11", f"{p[1]}/44"
+        elif p:
+            apart.append(f"{row['reward']} {p[0]}/11, {p[1]}/44")
         out.write(
             f"| {row['reward']} | {_mean_std(row['sr_a'])} / {row['furniture']} | {paper_a} | "
             f"{_mean_std(row['sr_con'])} / {row['connections']} | {paper_c} | {row['seeds']} |\n"
+        )
+    if apart:
+        out.write(
+            "\nNot the paper's 11 furniture, so the paper's figures (SR_a, SR_con) are not "
+            f"beside ours: {'; '.join(apart)}.\n"
         )
     return out.getvalue()
 
