@@ -440,8 +440,11 @@ def test_a_resumed_run_is_the_run_uninterrupted(which, request, tmp_path):
     assert any(record["actions"] for record in rollout["envs"])
     assert state["timesteps"] < TrainConfig.load(copy / "config.json").steps
     (copy / FINAL_MODEL).unlink()  # killed after the checkpoint
+    events_before = list((copy / "tb").glob("*/events.out.tfevents.*"))
     resume(copy, progress_bar=False)
     assert _same_run(run, copy)
+    # one events file more, the resumed writer's (no header-only file of SB3's writer)
+    assert len(list((copy / "tb").glob("*/events.out.tfevents.*"))) == len(events_before) + 1
     # TensorBoard shows each step once: what the killed run logged after its checkpoint
     # is purged (train/* of the update before the checkpoint is not logged again)
     steps = _tensorboard_steps(copy)

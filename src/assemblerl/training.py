@@ -775,11 +775,17 @@ def _resumed_logger(model: BaseAlgorithm, timesteps: int) -> Logger:
     written before the checkpoint was taken, so they stay."""
     from torch.utils.tensorboard import SummaryWriter
 
+    def events_files() -> set[Path]:
+        return set(Path(model.tensorboard_log).glob(f"{TB_LOG_NAME}_*/events.out.tfevents.*"))
+
+    earlier = events_files()
     logger = configure_logger(model.verbose, model.tensorboard_log, TB_LOG_NAME, False)
     for output in logger.output_formats:
         if isinstance(output, TensorBoardOutputFormat):
             folder = output.writer.log_dir
-            output.writer.close()  # leaves an events file holding only its header
+            output.writer.close()
+            for header_only in events_files() - earlier:  # what the closed writer made
+                header_only.unlink()
             output.writer = SummaryWriter(log_dir=folder, purge_step=timesteps + 1)
     return logger
 
