@@ -62,6 +62,7 @@ from assemblerl.assembly.state import AssemblyState
 from assemblerl.env.assembly_env import AssemblyEnv
 from assemblerl.geometry import compiled
 from assemblerl.presets import SHORT_NAMES
+from assemblerl.provenance import machine_line
 from assemblerl.reward.scoring import CloudScorer
 
 
@@ -244,6 +245,7 @@ def main() -> None:
     if args.only == "against" and not args.against:
         parser.error("--only against needs --against REV")
     opts = Options(n_sequences=1, n_wrong=args.wrong, repeat=1, random_steps=0, modes=())
+    print(machine_line())
     if args.against and args.only in (None, "against"):
         against(args.furniture, opts, args.against, args.repeat)
         if args.only == "against":

@@ -63,6 +63,7 @@ from assemblerl.geometry.measures import build_tree
 from assemblerl.geometry.transforms import transform_points
 from assemblerl.oracle import correct_sequences, split_actions
 from assemblerl.presets import SHORT_NAMES
+from assemblerl.provenance import machine_line
 from assemblerl.reward.scoring import CloudScorer, Score, decisions
 
 LIBRARY = Path("/work/shared/furniture/assemblerl")
@@ -443,6 +444,7 @@ def main() -> None:
     unknown = sorted(set(names) - set(REFERENCE_MS))
     if unknown:
         raise SystemExit(f"unknown furniture {unknown}; valid: {sorted(REFERENCE_MS)}")
+    print(machine_line())
     print(f"ICP backend: {resolve_backend(args.backend)}")
     print(
         f"{'furniture':<11}{'pts':>6} {'mode':<9}{'step':>8}{'p90':>7}{'score':>8}"

@@ -27,6 +27,7 @@ from assemblerl.furniture.library import load_furniture
 from assemblerl.geometry.kdtree import PointTree
 from assemblerl.geometry.sampling import PartSampler
 from assemblerl.presets import PAPER_PRESETS, SHORT_NAMES
+from assemblerl.provenance import machine_line
 
 LIBRARY = "/work/shared/furniture/assemblerl"
 QUERIES = (("surface", 0.0), ("5mm", 0.005), ("3cm", 0.03), ("20cm", 0.2))
@@ -49,6 +50,7 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=5, help="best of this many runs")
     args = parser.parse_args()
     threads = os.environ.get("OMP_NUM_THREADS", "unset (all cores)")
+    print(machine_line())
     print(f"OMP_NUM_THREADS: {threads}; ms per query of the whole cloud, best of {args.repeat}")
     head = " ".join(f"{q}:k{k}".rjust(16) for q, _ in QUERIES for k, _ in KINDS)
     print(f"{'furniture':11s} {'pts':>5s} {head}   build")

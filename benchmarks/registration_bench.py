@@ -36,6 +36,7 @@ from assemblerl.geometry.registration import (
 )
 from assemblerl.geometry.sampling import PartSampler
 from assemblerl.geometry.transforms import make_pose, random_pose, transform_points
+from assemblerl.provenance import machine_line
 
 PARTIAL = (0, 1, 2)
 
@@ -118,6 +119,7 @@ def _cases(n: int, rng: np.random.Generator) -> list[tuple[str, Callable[[], obj
 
 def main(repeat: int = 5) -> None:
     rng = np.random.default_rng(0)
+    print(machine_line())
     print(f"{'points':>7} {'case':<36} {'ms/call':>8}  notes")
     for n in (5000, 10000):
         for name, fn, note in _cases(n, rng):

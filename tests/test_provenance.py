@@ -26,3 +26,19 @@ def test_record_has_this_machines_cpu_id():
         f"{first['vendor_id']} family {first['cpu family']} model {first['model']} "
         f"stepping {first['stepping']}"
     )
+
+
+def test_machine_line_names_cpu_cores_kernels_commit_and_packages(monkeypatch):
+    import os
+    from importlib import metadata
+
+    import torch
+
+    monkeypatch.setattr(provenance, "source_commit", lambda: "0123456789abcdef" * 2 + "+dirty")
+    line = provenance.machine_line()
+    assert line.startswith(f"machine: {provenance.cpu_model()}")
+    assert f"{os.cpu_count()} cores, {torch.backends.cpu.get_cpu_capability()};" in line
+    assert "commit 0123456789ab+dirty;" in line
+    assert f"numba {metadata.version('numba')}" in line
+    monkeypatch.setattr(provenance, "source_commit", lambda: None)
+    assert "commit not a git checkout;" in provenance.machine_line()

@@ -138,3 +138,23 @@ def environment_record() -> dict[str, Any]:
         "packages": {name: _version(name) for name in PACKAGES},
         "variables": {k: os.environ[k] for k in ENV_VARIABLES if k in os.environ},
     }
+
+
+def _short(commit: str | None) -> str:
+    if commit is None:
+        return "not a git checkout"
+    return commit[:12] + ("+dirty" if commit.endswith("+dirty") else "")
+
+
+def machine_line() -> str:
+    """One line for the head of a timing benchmark's output: where it ran, so that two
+    runs' seconds can be told apart (the CPU, its PyTorch kernels, the source commit and
+    the packages the timed code runs on)."""
+    import torch
+
+    cpu = cpu_model() + (f" [{cpu_id()}]" if cpu_id() else "")
+    packages = ", ".join(f"{n} {_version(n)}" for n in ("torch", "numpy", "numba", "pykdtree"))
+    return (
+        f"machine: {cpu}, {os.cpu_count()} cores, {torch.backends.cpu.get_cpu_capability()}; "
+        f"commit {_short(source_commit())}; {packages}"
+    )
