@@ -356,3 +356,22 @@ def test_load_plan_checks_types_and_indices(oracle, tmp_path, change, message):
     with pytest.raises(PlanFormatError, match=message) as info:
         load_plan(bad)
     assert str(bad) in str(info.value)
+
+
+def test_pictures_decimate_big_meshes_without_holes():
+    """A mesh over the face budget is decimated, not thinned to a random subset of its
+    faces (which left holes all over a detailed part): the sphere keeps its area."""
+    import trimesh
+
+    from assemblerl import render
+
+    class Part:  # what the renderer reads of a part
+        mesh = trimesh.creation.icosphere(subdivisions=5)  # 20480 faces
+
+    vertices, faces = render._simplified(Part, 2000)
+    assert 1500 <= len(faces) <= 2000
+    area = trimesh.Trimesh(vertices, faces, process=False).area
+    assert area == pytest.approx(Part.mesh.area, rel=0.02)  # a 2000-face subset: ~10 %
+    assert render._simplified(Part, 2000)[1] is faces  # decimated once per mesh and budget
+    small, budget = render._simplified(Part, 30000), len(Part.mesh.faces)
+    assert len(small[1]) == budget  # within the budget: the mesh as it is

@@ -13,6 +13,7 @@ every picture. Every file is written atomically (temporary file, then replace).
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -365,14 +366,14 @@ def plot_contact_sheet(
     count = len(plan.steps) + 1
     rows = -(-count // columns)
     cols = -(-count // rows)
-    fig = plt.figure(figsize=(2.8 * cols + 2.3, 2.5 * rows + 0.7))
-    fig.subplots_adjust(
+    fig = plt.figure(figsize=(2.8 * cols + 2.3, 2.5 * rows + 0.9))
+    fig.subplots_adjust(  # room for the two-line step captions under the title
         left=0.0,
         right=1 - 2.3 / fig.get_figwidth(),
         bottom=0.0,
-        top=1 - 0.55 / fig.get_figheight(),
+        top=1 - 0.75 / fig.get_figheight(),
         wspace=0.0,
-        hspace=0.08,
+        hspace=0.15,
     )
     for upto in range(count):
         ax = fig.add_subplot(rows, cols, upto + 1, projection="3d")
@@ -382,8 +383,8 @@ def plot_contact_sheet(
             label = f"start: {plan.seed_name}"
         elif step.attached:
             verdict = "correct" if step.correct else "wrong"
-            label = f"{step.step}: {step.part_name} -> {step.onto_name}, {step.reward:+.0f}, "
-            label += verdict
+            joined = textwrap.fill(f"{step.step}: {step.part_name} -> {step.onto_name}", 34)
+            label = f"{joined}\n{step.reward:+.0f}, {verdict}"  # a long line ran into the next
         else:
             label = f"{step.step}: invalid action, {step.reward:+.0f}"
         ax.set_title(label, fontsize=9, color=_caption_colour(step), pad=0)

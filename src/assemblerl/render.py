@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import weakref
 from pathlib import Path
 
 import matplotlib
@@ -18,13 +19,29 @@ from assemblerl.furniture.model import Furniture
 PALETTE = plt.get_cmap("tab10").colors + plt.get_cmap("Set2").colors
 
 
+_SIMPLIFIED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+"""Per mesh, its simplified (vertices, faces) by face budget: a plan's pictures draw
+every part once per step."""
+
+
 def _simplified(part, max_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """``part``'s mesh with at most ``max_faces`` faces, so big meshes stay light to draw:
+    quadric edge-collapse decimation (fast-simplification, the library trimesh's own
+    ``simplify_quadric_decimation`` calls; called directly since that wrapper passes it
+    the mesh's read-only arrays, which it refuses). A fixed random subset of the faces,
+    as before, left holes all over a detailed part (the swivel chair's seat)."""
     mesh = part.mesh
-    faces = np.asarray(mesh.faces)
-    if len(faces) > max_faces:  # keep a random but fixed subset so big meshes stay light
-        keep = np.random.default_rng(0).choice(len(faces), max_faces, replace=False)
-        faces = faces[np.sort(keep)]
-    return np.asarray(mesh.vertices), faces
+    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    if len(faces) <= max_faces:
+        return vertices, faces
+    done = _SIMPLIFIED.setdefault(mesh, {})
+    if max_faces not in done:
+        import fast_simplification
+
+        points = np.array(vertices, dtype=np.float64)  # writable, C-ordered copies
+        triangles = np.array(faces, dtype=np.int64)
+        done[max_faces] = fast_simplification.simplify(points, triangles, target_count=max_faces)
+    return done[max_faces]
 
 
 _TAB10, _TAB20 = plt.get_cmap("tab10").colors, plt.get_cmap("tab20").colors
@@ -42,7 +59,7 @@ def part_color(index: int) -> tuple[float, float, float]:
 
 def part_triangles(part, max_faces: int = 20000) -> np.ndarray:
     """(F, 3, 3) float triangles of ``part``'s mesh in its own frame (at most
-    ``max_faces``, a fixed subset of bigger meshes)."""
+    ``max_faces``: bigger meshes are decimated)."""
     vertices, faces = _simplified(part, max_faces)
     return vertices[faces]
 
