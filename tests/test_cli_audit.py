@@ -49,6 +49,17 @@ def test_audit_prints_the_library_counts_and_writes_every_step(tmp_path):
         (["--n-points", "0"], "--n-points must be >= 1, got 0"),
         (["lack"], "give the folder of its XMLs"),
         (["proc_nosuch_s0"], "unknown furniture 'proc_nosuch_s0'"),
+        # one option, two names: the second was taken for a furniture without a word why
+        (
+            ["--reward", "assemblerl", "assemblerl-plus"],
+            "'assemblerl-plus' is a reward, not a furniture: give each with its own --reward "
+            "(e.g. --reward assemblerl --reward assemblerl-plus)",
+        ),
+        (
+            ["--registration", "robust", "official"],
+            "'official' is a registration, not a furniture: give each with its own "
+            "--registration (e.g. --registration robust --registration official)",
+        ),
     ],
 )
 def test_bad_input_exits_2_before_any_work(tmp_path, monkeypatch, args, fragment):

@@ -73,8 +73,7 @@ def audit_command(
 ) -> None:
     """Reward audit: correct steps rewarded and wrong steps rejected, per furniture."""
     from assemblerl.audit import GOAL_SHARE, audit_furniture, summarize
-    from assemblerl.env.assembly_env import check_names, resolve_library
-    from assemblerl.experiments import check_furniture
+    from assemblerl.env.assembly_env import check_names
     from assemblerl.files import check_output_file
 
     names = furniture or [DEFAULT_FURNITURE]
@@ -96,8 +95,7 @@ def audit_command(
         for r in rewards:
             for mode in modes:
                 check_names(r, mode, "descriptor", "fixed")
-        for name in names:
-            check_furniture(name, resolve_library(library))
+        _check_furniture(names, library)
         if out is not None:
             check_output_file(out)
     except (AssemblerlError, ValueError, FileNotFoundError) as exc:
@@ -160,3 +158,30 @@ def _write_steps(out: Path, rows: list[dict]) -> None:
             writer.writerows(rows)
     except OSError as exc:
         _fail(f"cannot write {str(out)!r}: {exc}")
+
+
+def _check_furniture(names: list[str], library: Path | None) -> None:
+    from assemblerl.env.assembly_env import resolve_library
+    from assemblerl.experiments import check_furniture
+
+    for name in names:
+        try:
+            check_furniture(name, resolve_library(library))
+        except AssemblerlError as exc:
+            raise _misplaced(name, exc) or exc from None
+
+
+def _misplaced(name: str, exc: Exception) -> ArgumentError | None:
+    """An unknown furniture that is a reward or registration name: the option before it
+    took one value and the next landed among the furniture (``--reward a b``); say so."""
+    from assemblerl.reward import reward_names
+    from assemblerl.reward.scoring import REGISTRATION_MODES
+
+    for option, known in (("--reward", reward_names()), ("--registration", REGISTRATION_MODES)):
+        if name in known:
+            other = next(k for k in known if k != name)
+            return ArgumentError(
+                f"{exc}\n{name!r} is a {option[2:]}, not a furniture: give each with its own "
+                f"{option} (e.g. {option} {other} {option} {name})"
+            )
+    return None
