@@ -12,6 +12,7 @@ import typer
 from typer.testing import CliRunner
 
 from assemblerl.assembly.actions import decode, encode, make_action
+from assemblerl.cli import app as cli_app
 from assemblerl.cli_assemble import assemble_command
 from assemblerl.env.assembly_env import AssemblyEnv
 from assemblerl.oracle import correct_sequences
@@ -375,3 +376,52 @@ def test_pictures_decimate_big_meshes_without_holes():
     assert render._simplified(Part, 2000)[1] is faces  # decimated once per mesh and budget
     small, budget = render._simplified(Part, 30000), len(Part.mesh.faces)
     assert len(small[1]) == budget  # within the budget: the mesh as it is
+
+
+def test_cli_library_plan_plays_a_correct_order(tmp_path):
+    """`library plan`: the ground truth's order played through the env, scored by the
+    reward, written as `assemble` writes a policy's plan (no training curves)."""
+    out = tmp_path / "plan"
+    args = ["library", "plan", FURNITURE, "--n-points", "2000", "--seed", "3", "--out", str(out)]
+    result = CliRunner().invoke(cli_app, args)
+    assert result.exit_code == 0, result.output
+    plan = load_plan(out / "plan.json")
+    assert plan.furniture == FURNITURE and plan.sr_a and plan.ended_by == "complete"
+    assert all(s.attached and s.correct for s in plan.steps)
+    assert (
+        len(plan.steps)
+        == AssemblyEnv(furniture=FURNITURE, encoder="descriptor").furniture.n_parts - 1
+    )
+    assert "the ground truth chose every action" in " ".join(result.output.split())
+    assert sorted(p.name for p in out.iterdir()) == [
+        "measures.png",
+        "plan.json",
+        "steps",
+        "steps.png",
+    ]
+    # the same seed, the same order; another seed may pick another
+    again = CliRunner().invoke(cli_app, [*args[:-1], str(tmp_path / "again")])
+    assert again.exit_code == 0
+    assert [s.action for s in load_plan(tmp_path / "again" / "plan.json").steps] == [
+        s.action for s in plan.steps
+    ]
+
+
+def test_cli_library_plan_errors_exit_2_and_write_nothing(tmp_path, monkeypatch):
+    import assemblerl.oracle
+
+    runner, app, out = CliRunner(), cli_app, tmp_path / "plan"
+    for args, fragment in (
+        (["--reward", "nope"], "unknown reward 'nope'"),
+        (["--seed", "-1"], "--seed"),
+        (["--n-points", "3"], "n_points"),
+    ):
+        result = runner.invoke(app, ["library", "plan", FURNITURE, *args, "--out", str(out)])
+        assert result.exit_code == 2 and fragment in result.output, result.output
+    result = runner.invoke(app, ["library", "plan", "proc_nosuch_s0", "--out", str(out)])
+    assert result.exit_code == 2 and "unknown furniture 'proc_nosuch_s0'" in result.output
+    monkeypatch.setattr(assemblerl.oracle, "correct_sequences", lambda *a, **k: iter(()))
+    result = runner.invoke(app, ["library", "plan", FURNITURE, "--out", str(out)])
+    assert result.exit_code == 2
+    assert "the ground truth accepts no complete assembly from the seed" in result.output
+    assert not out.exists()

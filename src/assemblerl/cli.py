@@ -9,7 +9,7 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from assemblerl.cli_assemble import assemble_command
+from assemblerl.cli_assemble import assemble_command, plan_command
 from assemblerl.cli_audit import audit_command
 from assemblerl.cli_console import OptionalPath, console, show_warnings_as_lines
 from assemblerl.cli_console import fail as _fail
@@ -268,6 +268,7 @@ app.command("evaluate")(evaluate_command)
 app.command("benchmark")(benchmark_command)
 app.command("report")(report_command)
 app.command("assemble")(assemble_command)
+library_app.command("plan")(plan_command)
 app.command("audit")(audit_command)
 app.add_typer(encoder_app, name="encoder")
 

@@ -161,10 +161,100 @@ def assemble_command(
     )
 
 
-def _print_plan(plan, title: str) -> None:
+class NoCorrectSequenceError(AssemblerlError, ValueError):
+    """A furniture whose ground truth accepts no complete assembly from its seed."""
+
+
+def plan_command(
+    name: Annotated[str, typer.Argument(help="Furniture name (short paper names too).")] = (
+        "proc_table_s0"
+    ),
+    library: Annotated[
+        Path | None,
+        typer.Option(
+            "--library",
+            "-l",
+            help="Folder of IKEA-format XMLs (default: $ASSEMBLERL_LIBRARY, else procedural).",
+        ),
+    ] = None,
+    reward: Annotated[str, typer.Option(help="Reward that scores the steps.")] = "assemblerl",
+    registration: Annotated[str, typer.Option(help="robust, official or global.")] = "robust",
+    n_points: Annotated[
+        int | None, typer.Option(help="Points of P^t and P^T (default: the preset's).")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the poses and of the order.")] = 0,
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Folder for plan.json and the pictures.")
+    ] = Path("assembly"),
+) -> None:
+    """A correct assembly plan of one furniture, with pictures; no policy needed.
+
+    The ground truth picks a correct order (random among them, by --seed), the env plays
+    it and the reward scores every step; writes what `assemblerl assemble` writes,
+    training.png aside. Shows how a furniture goes together and how a reward judges its
+    correct steps (a correct step the reward ends the episode on ends the plan, as in
+    training)."""
+    import numpy as np
+
+    from assemblerl.env.assembly_env import AssemblyEnv
+    from assemblerl.errors import seed_problem
+    from assemblerl.oracle import correct_sequences
+    from assemblerl.plan import make_plan, write_plan
+    from assemblerl.plots import plot_assembly_steps, plot_contact_sheet, plot_measures
+
+    try:
+        problem = seed_problem("--seed", seed)
+        if problem:
+            raise ValueError(problem)
+        check_out(out)  # before the episode is played
+        env = AssemblyEnv(
+            furniture=name,
+            library=library,
+            reward=reward,
+            registration=registration,
+            encoder="descriptor",  # the plan needs no part features; no PointNet++ pass
+            n_points=n_points,
+        )
+        env.reset(seed=seed)
+        order = next(
+            correct_sequences(env.ground_truth, env.state, np.random.default_rng(seed)), None
+        )
+        if order is None:
+            raise NoCorrectSequenceError(
+                f"{env.furniture.name}: the ground truth accepts no complete assembly from "
+                f"the seed {env.furniture.parts[env.furniture.seed].name!r} "
+                "(`assemblerl library show` says why)"
+            )
+        actions = iter(order)
+        plan = make_plan(lambda _env, _obs: next(actions), env, seed=seed)
+        steps: list[Path] = []
+
+        def write(folder: Path) -> None:
+            write_plan(plan, folder / PLAN_FILE)
+            steps.extend(plot_assembly_steps(env.furniture, plan, folder / STEPS_DIR))
+            plot_contact_sheet(env.furniture, plan, folder / SHEET_FILE)
+            plot_measures(plan, folder / MEASURES_FILE)
+
+        publish(out, write)
+    except (AssemblerlError, ValueError, OSError, KeyError) as exc:
+        _fail(exc)
+    _print_plan(
+        plan,
+        f"{plan.furniture} / {reward} / the ground truth's order",
+        caption="* distractor site; the ground truth chose every action",
+    )
+    console.print(
+        f"wrote {out / PLAN_FILE}, {len(steps)} step pictures in {out / STEPS_DIR}, "
+        f"{SHEET_FILE}, {MEASURES_FILE}"
+    )
+
+
+def _print_plan(
+    plan, title: str, caption: str = "* distractor site; ground truth: never seen by the policy"
+) -> None:
     table = Table(
         title=f"{title}: {len(plan.steps)} steps",
-        caption="* distractor site; ground truth: never seen by the policy",
+        caption=caption,
         box=box.SIMPLE_HEAVY,
     )
     for col in (
