@@ -73,6 +73,34 @@ def publish(out: Path, write: Callable[[Path], None]) -> None:
             shutil.rmtree(staging, ignore_errors=True)
 
 
+def publish_plan(
+    out: Path, furniture, plan, training: tuple[list[dict], str] | None = None
+) -> list[Path]:
+    """Write ``plan`` into ``out`` (see :func:`publish`): plan.json, the step pictures
+    (returned), the contact sheet, the measures and, given ``training`` (metrics rows and
+    a title), the training curves."""
+    from assemblerl.plan import write_plan
+    from assemblerl.plots import (
+        plot_assembly_steps,
+        plot_contact_sheet,
+        plot_measures,
+        plot_training,
+    )
+
+    steps: list[Path] = []
+
+    def write(folder: Path) -> None:
+        write_plan(plan, folder / PLAN_FILE)
+        steps.extend(plot_assembly_steps(furniture, plan, folder / STEPS_DIR))
+        plot_contact_sheet(furniture, plan, folder / SHEET_FILE)
+        plot_measures(plan, folder / MEASURES_FILE)
+        if training is not None:
+            plot_training(training[0], folder / TRAINING_FILE, title=training[1])
+
+    publish(out, write)
+    return steps
+
+
 def _merge(staging: Path, out: Path) -> None:
     """Move the staged outputs into the existing folder ``out`` (the plan last)."""
     steps = out / STEPS_DIR
@@ -108,13 +136,7 @@ def assemble_command(
     training curves (training.png)."""
     import torch
 
-    from assemblerl.plan import make_plan, write_plan
-    from assemblerl.plots import (
-        plot_assembly_steps,
-        plot_contact_sheet,
-        plot_measures,
-        plot_training,
-    )
+    from assemblerl.plan import make_plan
     from assemblerl.training import (
         CONFIG_FILE,
         TrainConfig,
@@ -138,18 +160,8 @@ def assemble_command(
         check_policy_fits(policy, env, run_dir / model)
         env.reset(seed=config.seed)
         plan = make_plan(policy, env, deterministic=deterministic)
-        rows = read_metrics(run_dir)
         title = f"{config.furniture} / {config.reward} / {config.algorithm}"
-        steps: list[Path] = []
-
-        def write(folder: Path) -> None:
-            write_plan(plan, folder / PLAN_FILE)
-            steps.extend(plot_assembly_steps(env.furniture, plan, folder / STEPS_DIR))
-            plot_contact_sheet(env.furniture, plan, folder / SHEET_FILE)
-            plot_measures(plan, folder / MEASURES_FILE)
-            plot_training(rows, folder / TRAINING_FILE, title=title)
-
-        publish(out, write)
+        steps = publish_plan(out, env.furniture, plan, (read_metrics(run_dir), title))
     except (AssemblerlError, ValueError, OSError, KeyError) as exc:
         _fail(exc)
     finally:
@@ -199,8 +211,7 @@ def plan_command(
     from assemblerl.env.assembly_env import AssemblyEnv
     from assemblerl.errors import seed_problem
     from assemblerl.oracle import correct_sequences
-    from assemblerl.plan import make_plan, write_plan
-    from assemblerl.plots import plot_assembly_steps, plot_contact_sheet, plot_measures
+    from assemblerl.plan import make_plan
 
     try:
         problem = seed_problem("--seed", seed)
@@ -227,15 +238,7 @@ def plan_command(
             )
         actions = iter(order)
         plan = make_plan(lambda _env, _obs: next(actions), env, seed=seed)
-        steps: list[Path] = []
-
-        def write(folder: Path) -> None:
-            write_plan(plan, folder / PLAN_FILE)
-            steps.extend(plot_assembly_steps(env.furniture, plan, folder / STEPS_DIR))
-            plot_contact_sheet(env.furniture, plan, folder / SHEET_FILE)
-            plot_measures(plan, folder / MEASURES_FILE)
-
-        publish(out, write)
+        steps = publish_plan(out, env.furniture, plan)
     except (AssemblerlError, ValueError, OSError, KeyError) as exc:
         _fail(exc)
     _print_plan(
