@@ -140,10 +140,19 @@ def environment_record() -> dict[str, Any]:
     }
 
 
-def _short(commit: str | None) -> str:
-    if commit is None:
+def short_commit(commit: object) -> str:
+    """A :func:`source_commit` as shown in tables: 12 hex digits (``+dirty`` kept), or
+    "not a git checkout" for none."""
+    if not commit:
         return "not a git checkout"
-    return commit[:12] + ("+dirty" if commit.endswith("+dirty") else "")
+    text = str(commit)
+    return text[:12] + ("+dirty" if text.endswith("+dirty") else "")
+
+
+def cpu_label(model: object, ident: object) -> str:
+    """A CPU as shown in tables: its model name and, where known, ``[`` its
+    :func:`cpu_id` ``]``."""
+    return f"{model}" + (f" [{ident}]" if ident else "")
 
 
 def machine_line() -> str:
@@ -152,9 +161,9 @@ def machine_line() -> str:
     the packages the timed code runs on)."""
     import torch
 
-    cpu = cpu_model() + (f" [{cpu_id()}]" if cpu_id() else "")
+    cpu = cpu_label(cpu_model(), cpu_id())
     packages = ", ".join(f"{n} {_version(n)}" for n in ("torch", "numpy", "numba", "pykdtree"))
     return (
         f"machine: {cpu}, {os.cpu_count()} cores, {torch.backends.cpu.get_cpu_capability()}; "
-        f"commit {_short(source_commit())}; {packages}"
+        f"commit {short_commit(source_commit())}; {packages}"
     )

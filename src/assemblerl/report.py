@@ -17,6 +17,7 @@ from assemblerl.errors import AssemblerlError
 from assemblerl.experiments import TABLE_REWARDS
 from assemblerl.files import atomic_paths, folder_problem, folders_to_make, remove_folders
 from assemblerl.presets import SHORT_NAMES
+from assemblerl.provenance import cpu_label, short_commit
 from assemblerl.training import (
     CONFIG_FILE,
     ENVIRONMENT_FILE,
@@ -446,10 +447,6 @@ def _environment_of(run_dir: Path) -> dict[str, Any] | None:
     return data[0]
 
 
-def _bracketed(text: object) -> str:
-    return f" [{text}]" if text else ""
-
-
 def _environments(records: list[RunRecord]) -> str:
     """Where the runs ran, one row per distinct machine and software stack: policies
     trained on other vector paths or package versions need not agree (see
@@ -463,13 +460,9 @@ def _environments(records: list[RunRecord]) -> str:
         flags = env.get("cpu_vector_flags") or []
         packages = env.get("packages") or {}
         versions = ", ".join(f"{k} {v}" for k, v in packages.items() if k != "assemblerl" and v)
-        commit = env.get("source_commit")
-        shown = "not a git checkout" if not commit else str(commit)[:12]
-        if commit and str(commit).endswith("+dirty"):
-            shown += "+dirty"
         key = (
-            shown,
-            f"{env.get('cpu', '?')}{_bracketed(env.get('cpu_id'))} ({' '.join(flags)})",
+            short_commit(env.get("source_commit")),
+            f"{cpu_label(env.get('cpu', '?'), env.get('cpu_id'))} ({' '.join(flags)})",
             str(env.get("torch_cpu_capability", "?")),
             ", ".join(f"{k}={v}" for k, v in sorted((env.get("variables") or {}).items())) or "-",
             versions,
