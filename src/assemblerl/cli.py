@@ -11,7 +11,7 @@ from rich.table import Table
 
 from assemblerl.cli_assemble import assemble_command, plan_command
 from assemblerl.cli_audit import audit_command
-from assemblerl.cli_console import OptionalPath, console, show_warnings_as_lines
+from assemblerl.cli_console import LibraryOpt, console, show_warnings_as_lines
 from assemblerl.cli_console import fail as _fail
 from assemblerl.cli_encoder import encoder_app
 from assemblerl.cli_run import (
@@ -42,14 +42,6 @@ def _main() -> None:
     show_warnings_as_lines()
 
 
-LibraryOpt = Annotated[
-    OptionalPath,
-    typer.Option(
-        "--library",
-        "-l",
-        help="Folder of IKEA-format XMLs (default: $ASSEMBLERL_LIBRARY, else procedural).",
-    ),
-]
 SitesOpt = Annotated[
     int, typer.Option("--sites-per-part", help="Sites per part (distractors pad).")
 ]

@@ -13,10 +13,11 @@ import typer
 from rich import box
 from rich.table import Table
 
-from assemblerl.cli_console import console
+from assemblerl.cli_console import LibraryOpt, OptionalInt, console
 from assemblerl.cli_console import fail as _fail
-from assemblerl.errors import AssemblerlError
+from assemblerl.errors import ArgumentError, AssemblerlError, seed_problem
 from assemblerl.files import folder_problem, folders_to_make, remove_folders, shared_mode
+from assemblerl.furniture.procedural import DEFAULT_FURNITURE
 
 PLAN_FILE = "plan.json"
 STEPS_DIR = "steps"
@@ -178,21 +179,14 @@ class NoCorrectSequenceError(AssemblerlError, ValueError):
 
 
 def plan_command(
-    name: Annotated[str, typer.Argument(help="Furniture name (short paper names too).")] = (
-        "proc_table_s0"
-    ),
-    library: Annotated[
-        Path | None,
-        typer.Option(
-            "--library",
-            "-l",
-            help="Folder of IKEA-format XMLs (default: $ASSEMBLERL_LIBRARY, else procedural).",
-        ),
-    ] = None,
+    name: Annotated[
+        str, typer.Argument(help="Furniture name (short paper names too).")
+    ] = DEFAULT_FURNITURE,
+    library: LibraryOpt = None,
     reward: Annotated[str, typer.Option(help="Reward that scores the steps.")] = "assemblerl",
     registration: Annotated[str, typer.Option(help="robust, official or global.")] = "robust",
     n_points: Annotated[
-        int | None, typer.Option(help="Points of P^t and P^T (default: the preset's).")
+        OptionalInt, typer.Option(help="Points of P^t and P^T (default: the preset's).")
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the poses and of the order.")] = 0,
     out: Annotated[
@@ -209,14 +203,13 @@ def plan_command(
     import numpy as np
 
     from assemblerl.env.assembly_env import AssemblyEnv
-    from assemblerl.errors import seed_problem
     from assemblerl.oracle import correct_sequences
     from assemblerl.plan import make_plan
 
     try:
         problem = seed_problem("--seed", seed)
         if problem:
-            raise ValueError(problem)
+            raise ArgumentError(problem)
         check_out(out)  # before the episode is played
         env = AssemblyEnv(
             furniture=name,

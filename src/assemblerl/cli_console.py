@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
-from typing import NoReturn, Optional
+from typing import Annotated, NoReturn, Optional
 
 import typer
 from rich.console import Console
@@ -20,6 +20,16 @@ OptionalInt = Optional[int]  # noqa: UP045
 OptionalStr = Optional[str]  # noqa: UP045
 OptionalNames = Optional[list[str]]  # noqa: UP045
 """A repeatable option or variadic argument; None when not given."""
+
+LibraryOpt = Annotated[
+    OptionalPath,
+    typer.Option(
+        "--library",
+        "-l",
+        help="Folder of IKEA-format XMLs (default: $ASSEMBLERL_LIBRARY, else procedural).",
+    ),
+]
+"""The ``--library`` option of the commands that load one furniture by name."""
 
 
 def fail(exc: Exception | str) -> NoReturn:
