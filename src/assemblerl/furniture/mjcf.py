@@ -205,17 +205,17 @@ class _MeshAssets:
                 area = float(mesh.area)
             if np.prod(np.sign(scale)) < 0:  # mirrored: keep the normals pointing outwards
                 mesh.invert()
+            scaled = f"<mesh name={name!r}> scale='{' '.join(f'{v:g}' for v in scale)}'"
             if not area > 0.0 or not np.all(scale != 0.0):
                 raise FurnitureFormatError(
                     self.path,
-                    f"<mesh name={name!r}> scale='{' '.join(f'{v:g}' for v in scale)}' gives "
-                    f"mesh {file.name!r} ({where}) zero surface area or flattens it",
+                    f"{scaled} gives mesh {file.name!r} ({where}) zero surface area or flattens it",
                 )
             if not (np.all(np.isfinite(mesh.vertices)) and np.isfinite(area)):
                 raise FurnitureFormatError(
                     self.path,
-                    f"<mesh name={name!r}> scale='{' '.join(f'{v:g}' for v in scale)}' makes "
-                    f"mesh {file.name!r} ({where}) overflow to non-finite coordinates",
+                    f"{scaled} makes mesh {file.name!r} ({where}) overflow to non-finite "
+                    "coordinates",
                 )
             self.cache[name] = mesh
         return self.cache[name].copy()
