@@ -83,6 +83,8 @@ def test_overrides_apply_to_a_given_preset():
         ({"encoder_weights": "w.pt"}, "encoder 'descriptor' takes no weights"),
         ({"library": 123}, "library must be a folder path, got 123"),
         ({"seed_part": True}, "seed_part must be a part name or index, got True"),
+        ({"seed_part": 1.0}, "seed_part must be a part name or index, got 1.0"),
+        ({"seed_part": [0]}, "seed_part must be a part name or index, got [0]"),
         (
             {"render_mode": "human"},
             "render_mode 'human' is not supported; valid: None, 'rgb_array'",

@@ -258,7 +258,10 @@ class AssemblyEnv(gym.Env):
             )
         if library is not None and not isinstance(library, (str, os.PathLike)):
             raise ArgumentError(f"library must be a folder path, got {library!r}")
-        if isinstance(seed_part, (bool, np.bool_)):
+        if seed_part is not None and (
+            isinstance(seed_part, (bool, np.bool_))
+            or not isinstance(seed_part, (str, int, np.integer))
+        ):
             raise ArgumentError(f"seed_part must be a part name or index, got {seed_part!r}")
         cache_size = check_count("cache_size", cache_size, 0)
         sample_seed = check_count("sample_seed", sample_seed, 0)
