@@ -4,6 +4,7 @@ on a machine without them, never silently pass)."""
 from __future__ import annotations
 
 import os
+import signal
 from pathlib import Path
 
 import pytest
@@ -49,3 +50,23 @@ def lack():
     if not PAPER.is_dir():
         pytest.skip("../shared/furniture not present")
     return load_mjcf(PAPER / "table_lack_0825.xml")
+
+
+def _sigint_as(handler):
+    original = signal.signal(signal.SIGINT, handler)
+    yield
+    signal.signal(signal.SIGINT, original)
+
+
+@pytest.fixture
+def python_sigint():
+    """Ctrl-C handled as Python's own (KeyboardInterrupt) during the test, whatever the
+    suite started with: pytest run in the background of a script starts with Ctrl-C
+    ignored, and Python then installs no handler. Put back after."""
+    yield from _sigint_as(signal.default_int_handler)
+
+
+@pytest.fixture
+def ignored_sigint():
+    """Ctrl-C ignored during the test, as in a process started with ``nohup CMD &``."""
+    yield from _sigint_as(signal.SIG_IGN)

@@ -275,6 +275,7 @@ def test_an_unreadable_grid_record_is_refused_before_any_work(tmp_path):
     assert sorted(p.name for p in grid.iterdir()) == ["grid.json"]
 
 
+@pytest.mark.usefixtures("python_sigint")
 def test_ctrl_c_stops_a_grid_and_the_same_call_continues_it(tmp_path, monkeypatch):
     evaluate = EvaluationCallback.evaluate
 
@@ -298,6 +299,7 @@ def test_ctrl_c_stops_a_grid_and_the_same_call_continues_it(tmp_path, monkeypatc
     assert [r.summary for r in again] == [r.summary for r in results]
 
 
+@pytest.mark.usefixtures("python_sigint")
 def test_a_grid_worker_notes_ctrl_c_and_its_training_stops_at_once(tmp_path):
     """What cell_pool's workers do (defer_sigint): Ctrl-C before a cell's training
     starts stops it after its first step instead of killing the worker."""
@@ -313,6 +315,16 @@ def test_a_grid_worker_notes_ctrl_c_and_its_training_stops_at_once(tmp_path):
     finally:
         signal.signal(signal.SIGINT, previous)
         training._SIGINT_SEEN.clear()
+
+
+@pytest.mark.usefixtures("ignored_sigint")
+def test_a_grid_worker_of_a_grid_started_with_ctrl_c_ignored_keeps_ignoring_it():
+    from assemblerl import training
+
+    defer_sigint()
+    assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    signal.raise_signal(signal.SIGINT)
+    assert not training._SIGINT_SEEN.is_set()
 
 
 def test_a_library_that_is_a_file_or_comes_from_the_variable_says_so(tmp_path, monkeypatch):

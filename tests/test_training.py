@@ -546,6 +546,7 @@ def test_a_bad_rollout_state_is_named_and_nothing_is_written(serial_run, tmp_pat
     assert _contents(copy) == before
 
 
+@pytest.mark.usefixtures("python_sigint")
 def test_ctrl_c_stops_between_steps_and_the_run_resumes(tmp_path, monkeypatch):
     """The first SIGINT stops training after the step it came in (no traceback from
     wherever Python was), leaves what a kill leaves and puts the handler back."""
@@ -569,6 +570,25 @@ def test_ctrl_c_stops_between_steps_and_the_run_resumes(tmp_path, monkeypatch):
     resume(run, progress_bar=False)
     assert (run / FINAL_MODEL).is_file()
     assert [row["timesteps"] for row in read_metrics(run)] == [32, 64, 96, 128, 160]
+
+
+@pytest.mark.usefixtures("ignored_sigint")
+def test_ctrl_c_ignored_by_the_invoker_stays_ignored(tmp_path, monkeypatch):
+    """A process started with Ctrl-C ignored (``nohup assemblerl train ... &`` from a
+    script) trains on through a SIGINT, as Python does, and leaves it ignored."""
+    evaluate = EvaluationCallback.evaluate
+
+    def evaluate_then_ctrl_c(self):
+        keep_going = evaluate(self)
+        if self.num_timesteps == 32:
+            signal.raise_signal(signal.SIGINT)
+        return keep_going
+
+    monkeypatch.setattr(EvaluationCallback, "evaluate", evaluate_then_ctrl_c)
+    run = train(TrainConfig(steps=64, masked=True, **TINY), out=tmp_path, progress_bar=False)
+    assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    assert (run / FINAL_MODEL).is_file()
+    assert [row["timesteps"] for row in read_metrics(run)] == [32, 64]
 
 
 @pytest.mark.parametrize(

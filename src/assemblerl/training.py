@@ -837,8 +837,10 @@ def defer_sigint() -> None:
     """Make Ctrl-C in this process a note instead of a KeyboardInterrupt (the grid's
     worker processes: a worker waiting for its next cell would die with a traceback):
     training that is under way stops after its current step, training that starts
-    later stops after its first (see :func:`_stop_on_sigint`)."""
-    signal.signal(signal.SIGINT, lambda signum, frame: _SIGINT_SEEN.set())
+    later stops after its first (see :func:`_stop_on_sigint`). A worker of a grid started
+    with Ctrl-C ignored inherits that and keeps it."""
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        signal.signal(signal.SIGINT, lambda signum, frame: _SIGINT_SEEN.set())
 
 
 @contextmanager
@@ -848,7 +850,9 @@ def _stop_on_sigint(callback: EvaluationCallback) -> Iterator[None]:
     wherever Python happens to be (inside numba's compiled ICP it surfaces as a
     SystemError with a long traceback); a second Ctrl-C does what it did before (a
     KeyboardInterrupt, or in a grid worker nothing). Only in the main thread, the one
-    place Python lets a signal handler be set."""
+    place Python lets a signal handler be set, and not in a process started with Ctrl-C
+    ignored (``nohup assemblerl train ... &`` from a script): it keeps ignoring it, as
+    Python itself does."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -857,10 +861,12 @@ def _stop_on_sigint(callback: EvaluationCallback) -> Iterator[None]:
         callback.interrupted = True
         signal.signal(signal.SIGINT, previous)
 
+    previous = signal.getsignal(signal.SIGINT)
+    if previous is signal.SIG_IGN:
+        yield
+        return
     if _SIGINT_SEEN.is_set():  # Ctrl-C came while this (deferring) process set up
         callback.interrupted = True
-
-    previous = signal.getsignal(signal.SIGINT)
     if previous is None:  # set outside Python: put Python's own back afterwards
         previous = signal.default_int_handler
     signal.signal(signal.SIGINT, stop)
