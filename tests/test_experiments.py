@@ -305,15 +305,13 @@ def test_a_grid_worker_notes_ctrl_c_and_its_training_stops_at_once(tmp_path):
     starts stops it after its first step instead of killing the worker."""
     from assemblerl import training
 
-    previous = signal.getsignal(signal.SIGINT)
-    try:
+    try:  # python_sigint puts the handler back
         defer_sigint()
         signal.raise_signal(signal.SIGINT)  # no KeyboardInterrupt
         assert training._SIGINT_SEEN.is_set()
         with pytest.raises(TrainingInterrupted, match=r"at step 1 .*no checkpoint yet"):
             training.train(CELLS[0].config(BASE), out=tmp_path, progress_bar=False)
     finally:
-        signal.signal(signal.SIGINT, previous)
         training._SIGINT_SEEN.clear()
 
 

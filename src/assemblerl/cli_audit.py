@@ -164,9 +164,10 @@ def _check_furniture(names: list[str], library: Path | None) -> None:
     from assemblerl.env.assembly_env import resolve_library
     from assemblerl.experiments import check_furniture
 
+    folder = resolve_library(library)
     for name in names:
         try:
-            check_furniture(name, resolve_library(library))
+            check_furniture(name, folder)
         except AssemblerlError as exc:
             raise _misplaced(name, exc) or exc from None
 
