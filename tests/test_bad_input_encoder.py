@@ -178,7 +178,7 @@ def test_failed_write_leaves_old_outputs_and_no_temp_files(tmp_path, fake_traini
 
     monkeypatch.setattr(pretrain_mod, "_record", broken)
     res = runner.invoke(app, ["encoder", "pretrain", "-o", str(out), *QUICK])
-    assert "No space left" in _one_line_error(res, str(out))
+    assert "no space left on the device to write" in _one_line_error(res, str(out))
     assert _files(tmp_path) == {"enc.pt": b"old weights", "enc.json": old_record}
 
 

@@ -207,7 +207,9 @@ def test_a_failing_write_leaves_no_file_and_no_folder(tmp_path, monkeypatch):
 
     monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
     target = tmp_path / "new" / "report"
-    with pytest.raises(ReportError, match="No space left"):
+    with pytest.raises(
+        ReportError, match=r"no space left on the device to write .*a\.csv, .*b\.md"
+    ):
         _write_all(target, {"a.csv": b"1", "b.md": b"2"})
     assert list(tmp_path.iterdir()) == []
 

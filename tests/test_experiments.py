@@ -6,6 +6,7 @@ import json
 import os
 import signal
 import socket
+import sys
 from dataclasses import asdict
 
 import pytest
@@ -13,6 +14,7 @@ import pytest
 from assemblerl.errors import UnknownFurnitureError
 from assemblerl.experiments import (
     Cell,
+    GridCellFailed,
     GridError,
     GridInterrupted,
     _ray_session,
@@ -23,6 +25,7 @@ from assemblerl.experiments import (
     ray_task,
     run_grid,
 )
+from assemblerl.files import NoSpaceError
 from assemblerl.report import write_report
 from assemblerl.training import (
     SUMMARY_KEYS,
@@ -297,6 +300,88 @@ def test_ctrl_c_stops_a_grid_and_the_same_call_continues_it(tmp_path, monkeypatc
     again = run_grid(CELLS, tmp_path, BASE, workers=2)
     assert [r.skipped for r in again] == [True, True]
     assert [r.summary for r in again] == [r.summary for r in results]
+
+
+def test_a_failing_cell_stops_the_grid_naming_it_and_the_same_call_continues(tmp_path, monkeypatch):
+    """One process (workers=1): the failing cell's error, the cell and what finished;
+    the cells after it are not started."""
+    import assemblerl.experiments as experiments
+
+    cells = [*CELLS, Cell("proc_stool_s1", "assemblerl", 1)]
+    train = experiments.train
+
+    def disk_full_in_the_second_cell(config, **kwargs):
+        if config.reward == "assemblerl-plus":
+            raise NoSpaceError([tmp_path / "x" / "best_model.zip"])
+        return train(config, **kwargs)
+
+    monkeypatch.setattr(experiments, "train", disk_full_in_the_second_cell)
+    with pytest.raises(
+        GridCellFailed,
+        match=r"cell proc_stool_s1 / assemblerl-plus / seed 0 failed: NoSpaceError: no space"
+        r".*best_model\.zip.*; 1 of 3 cells of .* finished, and no cell was started after",
+    ) as info:
+        run_grid(cells, tmp_path, BASE, workers=1)
+    assert (info.value.cell, info.value.done, info.value.total) == (cells[1], 1, 3)
+    assert isinstance(info.value.__cause__, NoSpaceError)
+    assert len(list(tmp_path.glob("*__s1"))) == 0  # the third cell never started
+    monkeypatch.undo()
+    results = run_grid(cells, tmp_path, BASE, workers=1)
+    assert [r.skipped for r in results] == [True, False, False]
+
+
+FAILING_REWARD = """
+from assemblerl.reward import register_reward
+from assemblerl.reward.paper import AssembleRLReward
+
+
+@register_reward
+class Failing(AssembleRLReward):
+    name = "failing"
+
+    def attach(self, ctx):
+        raise RuntimeError("this reward fails")
+"""
+
+
+@pytest.fixture
+def failing_reward(tmp_path, monkeypatch):
+    """``failing_rewards:failing`` importable here and in spawned workers."""
+    (tmp_path / "failing_rewards.py").write_text(FAILING_REWARD)
+    path = [str(tmp_path), *os.environ.get("PYTHONPATH", "").split(os.pathsep)]
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(path).rstrip(os.pathsep))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield "failing_rewards:failing"
+    sys.modules.pop("failing_rewards", None)
+
+
+@pytest.mark.slow
+def test_a_failing_cell_in_a_worker_stops_the_grid_and_the_cell_beside_it_finishes(
+    tmp_path, failing_reward
+):
+    """Spawned workers: the worker's error reaches the main process as a GridCellFailed
+    naming its cell; the cell running beside it finishes."""
+    cells = [CELLS[0], Cell("proc_stool_s1", failing_reward, 0)]
+    grid = tmp_path / "grid"
+    with pytest.raises(
+        GridCellFailed,
+        match=r"cell proc_stool_s1 / failing_rewards:failing / seed 0 failed: "
+        r"RuntimeError: this reward fails; 1 of 2 cells",
+    ) as info:
+        run_grid(cells, grid, BASE, workers=2)
+    assert info.value.cell == cells[1] and (info.value.done, info.value.total) == (1, 2)
+    assert run_finished(next(grid.glob("*__assemblerl__*__s0")), BASE.steps)
+
+
+@pytest.mark.slow
+def test_a_failing_grid_of_workers_starts_no_further_cell(tmp_path, failing_reward):
+    """Both workers fail: the third cell is never started (the pool alone would have
+    queued it past the reach of cancel and run it), the first in order is named."""
+    cells = [Cell("proc_stool_s1", failing_reward, s) for s in (0, 1)] + [CELLS[0]]
+    grid = tmp_path / "grid"
+    with pytest.raises(GridCellFailed, match=r"failing / seed 0 failed: .*; 0 of 3 cells"):
+        run_grid(cells, grid, BASE, workers=2)
+    assert not list(grid.glob("*__assemblerl__*"))
 
 
 @pytest.mark.usefixtures("python_sigint")

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import errno
 import os
+import pickle
 import stat
+from pathlib import Path
 
 import pytest
 
 from assemblerl.files import (
+    NoSpaceError,
     OutputPathError,
     atomic_path,
     atomic_paths,
@@ -70,3 +74,46 @@ def test_a_fifo_or_device_in_the_way_is_refused_not_replaced(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["picture.png"]
     with pytest.raises(OutputPathError, match="is a folder"):
         check_output_file(tmp_path)
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs Linux's /dev/full")
+def test_a_full_disk_is_a_no_space_error_naming_the_file_and_leaves_the_old_one(tmp_path):
+    out = tmp_path / "model.zip"
+    out.write_text("old")
+    with pytest.raises(
+        NoSpaceError, match=r"no space left .* to write .*model\.zip \([\d,]+ MB free"
+    ):
+        with atomic_path(out) as tmp:
+            tmp.write_text("new, half")
+            with open("/dev/full", "wb") as full:  # a real ENOSPC from the kernel
+                full.write(b"x" * 100_000)
+                full.flush()
+    assert out.read_text() == "old"
+    assert _listing(tmp_path) == ["model.zip"]  # no temporary file left
+
+
+def _torch_on_a_full_disk():
+    """What torch.save raised when the grid's disk filled up (session 28): a RuntimeError
+    from its zip writer while handling the file object's OSError."""
+    try:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    except OSError:  # raised while handling it, as torch does (no "from")
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos")  # noqa: B904
+
+
+def test_a_full_disk_buried_in_another_error_is_found_and_other_errors_pass(tmp_path):
+    a, b = tmp_path / "w.pt", tmp_path / "w.json"
+    with pytest.raises(NoSpaceError) as info:
+        with atomic_paths(a, b):
+            _torch_on_a_full_disk()
+    assert info.value.errno == errno.ENOSPC and isinstance(info.value, OSError)
+    assert info.value.paths == [str(a), str(b)] and str(a) in str(info.value)
+    assert isinstance(info.value.__cause__, RuntimeError)
+    assert _listing(tmp_path) == []
+    # sent from a grid worker: the same error, message and files
+    sent = pickle.loads(pickle.dumps(info.value))
+    assert type(sent) is NoSpaceError and str(sent) == str(info.value)
+    assert sent.paths == info.value.paths
+    with pytest.raises(PermissionError):  # not a full disk: as it was raised
+        with atomic_path(a):
+            raise PermissionError(errno.EACCES, "denied")

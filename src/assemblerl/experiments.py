@@ -17,7 +17,7 @@ import numbers
 import os
 import socket
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from multiprocessing import get_context
@@ -71,6 +71,31 @@ class GridInterrupted(AssemblerlError):
             f"interrupted: {done} of {total} cells of {grid_dir} finished; the same command "
             "continues the grid (finished cells are skipped, the others resume from their "
             "checkpoints)"
+        )
+
+
+class GridCellFailed(AssemblerlError):
+    """A cell whose training raised an error (a full disk, a reward of one's own that
+    fails): the grid stopped there. Cells running beside it were let finish, cells not
+    started were dropped; once the cause is fixed, the same command continues the grid.
+
+    :param grid_dir: the grid's folder.
+    :param cell: the cell that failed (the first in the grid's order if several did).
+    :param error: what it raised (also the ``__cause__``).
+    :param done: cells of the grid finished, of ``total``.
+    """
+
+    def __init__(
+        self, grid_dir: Path, cell: Cell, error: BaseException, done: int, total: int
+    ) -> None:
+        self.grid_dir, self.cell, self.error = grid_dir, cell, error
+        self.done, self.total = done, total
+        super().__init__(
+            f"cell {cell.furniture} / {cell.reward} / seed {cell.seed} failed: "
+            f"{type(error).__name__}: {error}; {done} of {total} cells of {grid_dir} "
+            "finished, and no cell was started after the failure; once its cause is fixed, "
+            "the same command continues the grid (finished cells are skipped, the others "
+            "resume from their checkpoints)"
         )
 
 
@@ -349,32 +374,77 @@ def run_grid(
     n = workers if workers is not None else (os.cpu_count() or 1)
     if n == 1:
         results: list[CellResult] = []
-        try:
-            for c in cells:
+        for c in cells:
+            try:
                 results.append(run_cell(c, str(grid_dir), base_dict))
-        except TrainingInterrupted:
-            raise GridInterrupted(grid_dir, len(results), len(cells)) from None
+            except TrainingInterrupted:
+                raise GridInterrupted(grid_dir, len(results), len(cells)) from None
+            except Exception as exc:
+                raise GridCellFailed(grid_dir, c, exc, len(results), len(cells)) from exc
         return results
     finished = {i: _finished_cell(c, grid_dir, base) for i, c in enumerate(cells)}
     todo = [i for i, result in finished.items() if result is None]
     if not todo:  # a rerun of a finished grid: no worker process to start per cell
         return [finished[i] for i in range(len(cells))]  # type: ignore[misc]
+    futures: list[Future | None] = [None] * len(cells)
+    queue = iter(todo)
+    failed: tuple[int, BaseException] | None = None
     with one_thread_per_worker(), cell_pool(n) as pool:
-        futures = [
-            pool.submit(run_cell, c, str(grid_dir), base_dict) if finished[i] is None else None
-            for i, c in enumerate(cells)
-        ]
         try:
-            return [f.result() if f is not None else finished[i] for i, f in enumerate(futures)]
+            # at most n cells handed to the pool at a time (it would queue one more than
+            # it has workers, past the reach of cancel): a Ctrl-C or a failure lets the
+            # running cells end and starts no other
+            running = {
+                pool.submit(run_cell, cells[i], str(grid_dir), base_dict): i
+                for i in _take(queue, n)
+            }
+            for f, i in running.items():
+                futures[i] = f
+            while running:
+                done, _ = wait(running, return_when=FIRST_COMPLETED)
+                for f in done:
+                    del running[f]
+                failed = _first_failure(futures)
+                if failed is not None:
+                    if isinstance(failed[1], TrainingInterrupted):
+                        raise failed[1]
+                    break
+                for i in _take(queue, len(done)):
+                    f = pool.submit(run_cell, cells[i], str(grid_dir), base_dict)
+                    running[f] = i
+                    futures[i] = f
         except (KeyboardInterrupt, TrainingInterrupted):
             # the workers got the Ctrl-C too (deferred, cell_pool): their runs stop after
-            # the current step; cells not started are dropped
-            pool.shutdown(wait=True, cancel_futures=True)
-            done = sum(
-                f is None or (f.done() and not f.cancelled() and f.exception() is None)
-                for f in futures
-            )
-            raise GridInterrupted(grid_dir, done, len(cells)) from None
+            # the current step
+            pool.shutdown(wait=True)
+            raise GridInterrupted(grid_dir, _finished(futures, finished), len(cells)) from None
+        pool.shutdown(wait=True)  # a failure: the running cells finish (their work is kept)
+    if failed is None:
+        return [f.result() if f is not None else finished[i] for i, f in enumerate(futures)]
+    i, exc = _first_failure(futures) or failed
+    raise GridCellFailed(grid_dir, cells[i], exc, _finished(futures, finished), len(cells)) from exc
+
+
+def _take(queue: Iterator[int], k: int) -> list[int]:
+    """The next ``k`` items of ``queue`` (fewer at its end)."""
+    return [i for _, i in zip(range(k), queue, strict=False)]
+
+
+def _first_failure(futures: Sequence[Future | None]) -> tuple[int, BaseException] | None:
+    """The index and error of the first of ``futures`` (in cell order) that raised one."""
+    for i, f in enumerate(futures):
+        if f is not None and f.done() and not f.cancelled() and f.exception() is not None:
+            return i, f.exception()
+    return None
+
+
+def _finished(futures: Sequence[Future | None], skipped: dict[int, Any]) -> int:
+    """Cells finished: ``skipped`` (finished before, not None) or done without an error."""
+    return sum(
+        skipped[i] is not None
+        or (f is not None and f.done() and not f.cancelled() and f.exception() is None)
+        for i, f in enumerate(futures)
+    )
 
 
 def cell_pool(workers: int) -> ProcessPoolExecutor:

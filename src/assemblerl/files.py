@@ -11,7 +11,9 @@ not to warrant another dependency.)
 
 from __future__ import annotations
 
+import errno
 import os
+import shutil
 import tempfile
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
@@ -36,7 +38,9 @@ def atomic_paths(*paths: str | os.PathLike[str]) -> Iterator[list[Path]]:
     moved onto its target with ``os.replace``, in order: a set of files that belong
     together (weights and their record, a report's tables) is written before any of
     them replaces the old ones. On an error every temporary file is removed; an error
-    before the moves (in the block, or a full disk) leaves every target as it was."""
+    before the moves (in the block, or a full disk) leaves every target as it was. A
+    full disk is a :class:`NoSpaceError` naming the targets, whatever the writer in the
+    block raised for it."""
     targets = [Path(p) for p in paths]
     for path in targets:  # os.replace would put a plain file in place of a device or FIFO
         if path.exists() and not path.is_file():
@@ -57,6 +61,12 @@ def atomic_paths(*paths: str | os.PathLike[str]) -> Iterator[list[Path]]:
             os.chmod(tmp, shared_mode())
         for tmp, path in zip(temps, targets, strict=True):
             os.replace(tmp, path)
+    except Exception as exc:
+        if disk_full(exc) is None:
+            raise
+        for tmp in temps:  # before measuring what is free
+            tmp.unlink(missing_ok=True)
+        raise NoSpaceError(targets) from exc
     finally:
         for tmp in temps:
             tmp.unlink(missing_ok=True)
@@ -68,6 +78,51 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     it once the block has written it; on an error ``path`` is left as it was."""
     with atomic_paths(path) as (tmp,):
         yield tmp
+
+
+_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+def disk_full(exc: BaseException) -> OSError | None:
+    """The "no space left" (or "quota exceeded") :class:`OSError` that ``exc`` is or that
+    caused it, else None. Some writers bury it: torch's ``save`` raises a RuntimeError
+    ("unexpected pos ...") while handling the OSError of its file object."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno in _FULL:
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+class NoSpaceError(AssemblerlError, OSError):
+    """Files that could not be written because their device (or the user's quota) is
+    full. Names them and what is free; nothing of them was written (the old files, if
+    any, are as they were).
+
+    :param paths: the files being written.
+    """
+
+    def __init__(self, paths: Iterable[str | os.PathLike[str]], message: str = "") -> None:
+        self.paths = [str(p) for p in paths]
+        if not message:
+            try:
+                free = shutil.disk_usage(Path(self.paths[0]).parent).free
+                there = f"{free / 1e6:,.0f} MB free there"
+            except OSError:
+                there = "free space unknown"
+            message = (
+                f"no space left on the device to write {', '.join(self.paths)} ({there}); "
+                "nothing of it was written"
+            )
+        super().__init__(errno.ENOSPC, message)
+
+    def __str__(self) -> str:  # OSError's would put "[Errno 28]" first
+        return str(self.strerror)
+
+    def __reduce__(self):  # picklable as it is (grid workers send it to the main process)
+        return (type(self), (self.paths, self.strerror))
 
 
 class OutputPathError(AssemblerlError, ValueError):
