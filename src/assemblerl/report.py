@@ -380,7 +380,8 @@ def _bars_figure(records: list[RunRecord]):
     c = [np.mean(r["sr_con"]) / r["connections"] for r in rows]
     ax.bar(x - 0.2, a, 0.4, label="SR_a")
     ax.bar(x + 0.2, c, 0.4, label="SR_con")
-    ax.set_xticks(x, [r["reward"] for r in rows], rotation=20)
+    # anchored at their right end: centred, a long name ran into its neighbour's
+    ax.set_xticks(x, [r["reward"] for r in rows], rotation=25, ha="right", rotation_mode="anchor")
     ax.set_ylim(0, 1)
     ax.set_ylabel("success rate (mean over seeds)")
     ax.legend()
