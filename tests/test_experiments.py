@@ -346,12 +346,18 @@ class Failing(AssembleRLReward):
 
 @pytest.fixture
 def failing_reward(tmp_path, monkeypatch):
-    """``failing_rewards:failing`` importable here and in spawned workers."""
+    """``failing_rewards:failing`` importable here and in spawned workers; the reward
+    registry as it was afterwards (checking the cells imports and registers it here)."""
+    from assemblerl.reward import REWARDS
+
     (tmp_path / "failing_rewards.py").write_text(FAILING_REWARD)
     path = [str(tmp_path), *os.environ.get("PYTHONPATH", "").split(os.pathsep)]
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(path).rstrip(os.pathsep))
     monkeypatch.syspath_prepend(str(tmp_path))
+    registered = dict(REWARDS)
     yield "failing_rewards:failing"
+    REWARDS.clear()
+    REWARDS.update(registered)
     sys.modules.pop("failing_rewards", None)
 
 
