@@ -70,3 +70,32 @@ def python_sigint():
 def ignored_sigint():
     """Ctrl-C ignored during the test, as in a process started with ``nohup CMD &``."""
     yield from _sigint_as(signal.SIG_IGN)
+
+
+@pytest.fixture
+def importable(monkeypatch):
+    """``importable(folder, ..., modules=(name, ...))`` makes the folders importable here
+    and in child processes (sys.path and PYTHONPATH, for a grid's spawned workers).
+    Afterwards the reward and encoder registries are as they were, and the named modules
+    are unloaded (importing a plugin registers its rewards; other modules stay loaded)."""
+    import sys
+
+    from assemblerl.features.encoders import ENCODERS
+    from assemblerl.reward import REWARDS
+
+    registered, encoders, loaded = dict(REWARDS), dict(ENCODERS), []
+
+    def add(*folders: Path, modules: tuple[str, ...] = ()) -> None:
+        path = [*map(str, folders), *os.environ.get("PYTHONPATH", "").split(os.pathsep)]
+        monkeypatch.setenv("PYTHONPATH", os.pathsep.join(path).rstrip(os.pathsep))
+        for folder in reversed(folders):
+            monkeypatch.syspath_prepend(str(folder))
+        loaded.extend(modules)
+
+    yield add
+    REWARDS.clear()
+    REWARDS.update(registered)
+    ENCODERS.clear()
+    ENCODERS.update(encoders)
+    for name in loaded:
+        sys.modules.pop(name, None)

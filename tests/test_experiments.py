@@ -6,7 +6,6 @@ import json
 import os
 import signal
 import socket
-import sys
 from dataclasses import asdict
 
 import pytest
@@ -345,20 +344,12 @@ class Failing(AssembleRLReward):
 
 
 @pytest.fixture
-def failing_reward(tmp_path, monkeypatch):
-    """``failing_rewards:failing`` importable here and in spawned workers; the reward
-    registry as it was afterwards (checking the cells imports and registers it here)."""
-    from assemblerl.reward import REWARDS
-
+def failing_reward(tmp_path, importable):
+    """``failing_rewards:failing``, importable here and in spawned workers (checking the
+    cells imports and registers it here: the registry is put back after)."""
     (tmp_path / "failing_rewards.py").write_text(FAILING_REWARD)
-    path = [str(tmp_path), *os.environ.get("PYTHONPATH", "").split(os.pathsep)]
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(path).rstrip(os.pathsep))
-    monkeypatch.syspath_prepend(str(tmp_path))
-    registered = dict(REWARDS)
-    yield "failing_rewards:failing"
-    REWARDS.clear()
-    REWARDS.update(registered)
-    sys.modules.pop("failing_rewards", None)
+    importable(tmp_path, modules=("failing_rewards",))
+    return "failing_rewards:failing"
 
 
 @pytest.mark.slow

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import importlib
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -20,7 +19,7 @@ from assemblerl.cli import app
 from assemblerl.env import AssemblyEnv
 from assemblerl.errors import ArgumentError
 from assemblerl.experiments import Cell, make_grid, run_grid
-from assemblerl.features.encoders import ENCODERS, encoder_factory
+from assemblerl.features.encoders import encoder_factory
 from assemblerl.oracle import correct_sequences, split_actions
 from assemblerl.report import write_report
 from assemblerl.reward import REWARDS, Reward, make_reward, register_reward, reward_class
@@ -31,21 +30,11 @@ SPEC = "my_rewards:part-median"
 
 
 @pytest.fixture
-def plugins(monkeypatch, tmp_path):
+def plugins(tmp_path, importable):
     """``examples/`` and ``tmp_path`` importable here and in child processes; the
-    registry and the imported modules as they were afterwards."""
-    path = os.pathsep.join([str(EXAMPLES), str(tmp_path), os.environ.get("PYTHONPATH", "")])
-    monkeypatch.setenv("PYTHONPATH", path.rstrip(os.pathsep))
-    monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.syspath_prepend(str(EXAMPLES))
-    registered, encoders = dict(REWARDS), dict(ENCODERS)
-    yield tmp_path
-    REWARDS.clear()
-    REWARDS.update(registered)
-    ENCODERS.clear()
-    ENCODERS.update(encoders)
-    for name in ("my_rewards", "my_encoders", "broken_rewards"):  # other modules stay loaded
-        sys.modules.pop(name, None)
+    registries and the imported modules as they were afterwards."""
+    importable(EXAMPLES, tmp_path, modules=("my_rewards", "my_encoders", "broken_rewards"))
+    return tmp_path
 
 
 def test_a_module_spec_imports_the_module_and_finds_its_reward(plugins):

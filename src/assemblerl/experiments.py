@@ -388,40 +388,37 @@ def run_grid(
         return [finished[i] for i in range(len(cells))]  # type: ignore[misc]
     futures: list[Future | None] = [None] * len(cells)
     queue = iter(todo)
-    failed: tuple[int, BaseException] | None = None
+    failed = False
     with one_thread_per_worker(), cell_pool(n) as pool:
+
+        def submit(i: int) -> Future:
+            futures[i] = pool.submit(run_cell, cells[i], str(grid_dir), base_dict)
+            return futures[i]
+
         try:
             # at most n cells handed to the pool at a time (it would queue one more than
             # it has workers, past the reach of cancel): a Ctrl-C or a failure lets the
             # running cells end and starts no other
-            running = {
-                pool.submit(run_cell, cells[i], str(grid_dir), base_dict): i
-                for i in _take(queue, n)
-            }
-            for f, i in running.items():
-                futures[i] = f
+            running = {submit(i) for i in _take(queue, n)}
             while running:
-                done, _ = wait(running, return_when=FIRST_COMPLETED)
-                for f in done:
-                    del running[f]
-                failed = _first_failure(futures)
-                if failed is not None:
-                    if isinstance(failed[1], TrainingInterrupted):
-                        raise failed[1]
+                done, running = wait(running, return_when=FIRST_COMPLETED)
+                first = _first_failure(futures)
+                if first is not None:
+                    if isinstance(first[1], TrainingInterrupted):
+                        raise first[1]
+                    failed = True
                     break
-                for i in _take(queue, len(done)):
-                    f = pool.submit(run_cell, cells[i], str(grid_dir), base_dict)
-                    running[f] = i
-                    futures[i] = f
+                running |= {submit(i) for i in _take(queue, len(done))}
         except (KeyboardInterrupt, TrainingInterrupted):
             # the workers got the Ctrl-C too (deferred, cell_pool): their runs stop after
             # the current step
             pool.shutdown(wait=True)
             raise GridInterrupted(grid_dir, _finished(futures, finished), len(cells)) from None
         pool.shutdown(wait=True)  # a failure: the running cells finish (their work is kept)
-    if failed is None:
+    if not failed:
         return [f.result() if f is not None else finished[i] for i, f in enumerate(futures)]
-    i, exc = _first_failure(futures) or failed
+    # the first failure in cell order, among the cells that ran beside it too
+    i, exc = _first_failure(futures)  # type: ignore[misc]
     raise GridCellFailed(grid_dir, cells[i], exc, _finished(futures, finished), len(cells)) from exc
 
 
