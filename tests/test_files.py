@@ -16,6 +16,7 @@ from assemblerl.files import (
     atomic_path,
     atomic_paths,
     check_output_file,
+    hard_link,
     shared_mode,
 )
 
@@ -117,3 +118,31 @@ def test_a_full_disk_buried_in_another_error_is_found_and_other_errors_pass(tmp_
     with pytest.raises(PermissionError):  # not a full disk: as it was raised
         with atomic_path(a):
             raise PermissionError(errno.EACCES, "denied")
+
+
+def test_a_hard_link_is_one_file_under_two_names_and_a_rewrite_parts_them(tmp_path):
+    best, final = tmp_path / "best.zip", tmp_path / "final.zip"
+    best.write_text("policy")
+    final.write_text("older policy")
+    assert hard_link(best, final)
+    assert os.path.samefile(best, final) and final.read_text() == "policy"
+    assert _listing(tmp_path) == ["best.zip", "final.zip"]  # no temporary name left
+    with atomic_path(best) as tmp:  # a later save of either gets a file of its own
+        tmp.write_text("better policy")
+    assert (best.read_text(), final.read_text()) == ("better policy", "policy")
+
+
+def test_where_no_hard_link_can_be_made_the_target_is_left_for_a_copy(tmp_path, monkeypatch):
+    best, final = tmp_path / "best.zip", tmp_path / "final.zip"
+    best.write_text("policy")
+    final.write_text("older policy")
+
+    def no_links(src, dst):  # e.g. a FAT or some network file systems
+        raise PermissionError(errno.EPERM, "Operation not permitted", str(dst))
+
+    monkeypatch.setattr(os, "link", no_links)
+    assert not hard_link(best, final)
+    assert final.read_text() == "older policy" and not os.path.samefile(best, final)
+    assert _listing(tmp_path) == ["best.zip", "final.zip"]
+    with pytest.raises(OutputPathError, match="is a folder"):
+        hard_link(best, tmp_path)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import re
@@ -119,6 +120,124 @@ def test_resume_continues_the_step_count(run_dir, tmp_path):
     assert json.loads((copy / "summary.json").read_text())["timesteps"] == 160
     # one environment record per start: the first training and the resume
     assert len(json.loads((copy / "environment.json").read_text())) == 2
+
+
+def _policy(model):
+    return {k: v.clone() for k, v in model.policy.state_dict().items()}
+
+
+def _equal(a, b):
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("steps", [96, 80])
+def test_the_final_model_is_the_policy_the_last_evaluation_saw(steps, tmp_path, monkeypatch):
+    """The run stops at its last step, before PPO's update on that rollout (SB3's learn()
+    ends with one that no evaluation sees: final_model.zip was a policy never
+    evaluated), and takes exactly its steps when they are no multiple of the rollout's
+    32 (it ran on to 96). TensorBoard gets the last evaluation."""
+    seen = []
+    evaluate = EvaluationCallback.evaluate
+
+    def recording(self):
+        seen.append((self.num_timesteps, _policy(self.model)))
+        return evaluate(self)
+
+    monkeypatch.setattr(EvaluationCallback, "evaluate", recording)
+    run = train(TrainConfig(steps=steps, masked=True, **TINY), out=tmp_path, progress_bar=False)
+    rows = [int(r["timesteps"]) for r in read_metrics(run)]
+    assert rows == [32, 64, 96][: steps // 32] + ([steps] if steps % 32 else [])
+    assert json.loads((run / "summary.json").read_text())["timesteps"] == steps
+    assert seen[-1][0] == steps and _equal(_params(run / FINAL_MODEL), seen[-1][1])
+    assert _tensorboard_steps(run)["eval/sr_con"] == rows
+
+
+def _rewards_by_step(monkeypatch, sign):
+    """Evaluation rows whose reward is +-step: each row is the best so far (+1), or
+    only the first (-1)."""
+    from assemblerl import training
+
+    row = training._row
+
+    def rigged(results, steps, seconds, env):
+        rigged = {"sr_a": 0.0, "sr_con": 0.0, "episode_reward": sign * steps}
+        return {**row(results, steps, seconds, env), **rigged}
+
+    monkeypatch.setattr(training, "_row", rigged)
+
+
+@pytest.mark.slow
+def test_a_final_model_that_is_the_best_is_the_same_file(tmp_path, monkeypatch):
+    _rewards_by_step(monkeypatch, +1)
+    run = train(TrainConfig(steps=96, masked=True, **TINY), out=tmp_path, progress_bar=False)
+    assert os.path.samefile(run / BEST_MODEL, run / FINAL_MODEL)
+    assert not list(run.glob(".*"))  # no temporary name left
+    # extended (from its checkpoint at 64), the run saves new best and final models
+    kept = run / "kept.zip"
+    os.link(run / FINAL_MODEL, kept)
+    config = TrainConfig.load(run / "config.json")
+    config.steps = 128
+    config.save(run / "config.json")
+    resume(run, progress_bar=False)
+    assert os.path.samefile(run / BEST_MODEL, run / FINAL_MODEL)
+    assert not os.path.samefile(kept, run / FINAL_MODEL)
+    assert not _equal(_params(run / FINAL_MODEL), _params(kept))
+
+
+@pytest.mark.slow
+def test_a_run_stopped_when_solved_logs_its_solving_evaluation(tmp_path, monkeypatch):
+    """learn() writes TensorBoard logs at the end of a whole rollout: the evaluation that
+    stops a run mid-rollout was left out. Its policy is the best and the final one."""
+    from assemblerl import training
+
+    row = training._row
+
+    def solved_at_64(results, steps, seconds, env):
+        return {**row(results, steps, seconds, env), "sr_a": float(steps >= 64)}
+
+    monkeypatch.setattr(training, "_row", solved_at_64)
+    config = TrainConfig(steps=160, masked=True, stop_when_solved=True, **TINY)
+    run = train(config, out=tmp_path, progress_bar=False)
+    assert [r["timesteps"] for r in read_metrics(run)] == [32, 64]
+    steps = _tensorboard_steps(run)
+    assert steps["eval/sr_a"] == [32, 64] and steps["time/fps"] == [32, 64]
+    assert os.path.samefile(run / BEST_MODEL, run / FINAL_MODEL)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("links", [True, False])
+def test_a_final_model_that_is_not_the_best_or_cannot_be_linked_is_a_copy(
+    links, tmp_path, monkeypatch
+):
+    """An earlier best (rewards falling), or a file system without hard links."""
+    _rewards_by_step(monkeypatch, -1 if links else +1)
+    if not links:
+
+        def no_links(src, dst):
+            raise PermissionError(errno.EPERM, "Operation not permitted", str(dst))
+
+        monkeypatch.setattr(os, "link", no_links)
+    run = train(TrainConfig(steps=64, masked=True, **TINY), out=tmp_path, progress_bar=False)
+    best, final = _params(run / BEST_MODEL), _params(run / FINAL_MODEL)
+    assert not os.path.samefile(run / BEST_MODEL, run / FINAL_MODEL)
+    assert _equal(best, final) is not links  # the best is step 32's policy when rewards fall
+
+
+@pytest.mark.slow
+def test_a_run_killed_after_a_checkpoint_at_its_last_step_finishes_without_learning(
+    run_dir, tmp_path
+):
+    """Its steps lowered to its checkpoint's (64), a killed run has nothing left to
+    learn: it keeps the rows up to the checkpoint and saves the checkpoint's policy."""
+    copy = _copy(run_dir, tmp_path)
+    config = TrainConfig.load(copy / "config.json")
+    config.steps = 64
+    config.save(copy / "config.json")
+    (copy / FINAL_MODEL).unlink()
+    resume(copy, progress_bar=False)
+    assert [r["timesteps"] for r in read_metrics(copy)] == [32, 64]
+    assert _equal(_params(copy / FINAL_MODEL), _params(copy / CHECKPOINTS / "step_64.zip"))
 
 
 def test_corrupt_run_files_raise_typed_errors(tmp_path):
@@ -410,17 +529,18 @@ def _same_run(a, b):
 
 @pytest.fixture(scope="module")
 def serial_run(tmp_path_factory):
-    """One env, checkpoint at 128 of 160 steps, mid-episode."""
-    config = TrainConfig(steps=160, masked=True, **TINY)
+    """One env, checkpoint at 128 of 192 steps, mid-episode (two rollouts after it: the
+    run stops before PPO's update on its last one, so the first makes the difference)."""
+    config = TrainConfig(steps=192, masked=True, **TINY)
     return train(config, out=tmp_path_factory.mktemp("serial"), progress_bar=False)
 
 
 @pytest.fixture(scope="module")
 def parallel_run(tmp_path_factory):
     """Two env workers, initial poses drawn anew every episode (so the envs' own
-    generators matter), checkpoint at 128 of 160 steps."""
+    generators matter), checkpoint at 128 of 192 steps."""
     config = TrainConfig(
-        steps=160, masked=True, **{**TINY, "n_steps": 16}, n_envs=2, scatter="episode"
+        steps=192, masked=True, **{**TINY, "n_steps": 16}, n_envs=2, scatter="episode"
     )
     return train(config, out=tmp_path_factory.mktemp("parallel"), progress_bar=False)
 
@@ -446,11 +566,13 @@ def test_a_resumed_run_is_the_run_uninterrupted(which, request, tmp_path):
     # one events file more, the resumed writer's (no header-only file of SB3's writer)
     assert len(list((copy / "tb").glob("*/events.out.tfevents.*"))) == len(events_before) + 1
     # TensorBoard shows each step once: what the killed run logged after its checkpoint
-    # is purged (train/* of the update before the checkpoint is not logged again)
-    steps = _tensorboard_steps(copy)
+    # is purged; train/* of the update before the checkpoint, written at the next step,
+    # is not logged again
+    steps, uninterrupted = _tensorboard_steps(copy), _tensorboard_steps(run)
+    next_step = min(s for s in uninterrupted["time/fps"] if s > state["timesteps"])
     assert steps == {
-        tag: [s for s in got if s <= state["timesteps"] or not tag.startswith("train/")]
-        for tag, got in _tensorboard_steps(run).items()
+        tag: [s for s in got if s != next_step or not tag.startswith("train/")]
+        for tag, got in uninterrupted.items()
     }
     assert steps["time/fps"][-1] == TrainConfig.load(copy / "config.json").steps
 

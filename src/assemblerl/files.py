@@ -2,7 +2,8 @@
 
 Every file the package writes goes through :func:`atomic_path` or, for files that belong
 together, :func:`atomic_paths` (a temporary file in the target's folder, then
-``os.replace``), so a reader never sees half a file and a failure leaves the old one.
+``os.replace``), so a reader never sees half a file and a failure leaves the old one;
+:func:`hard_link` gives a file a second name the same way.
 :func:`folder_problem` says, before any work is done, why a folder cannot take outputs;
 :func:`folders_to_make` and :func:`remove_folders` undo the folders a failed write made.
 (The standard library has the pieces but not this combination; they are small enough
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import errno
 import os
+import secrets
 import shutil
 import tempfile
 from collections.abc import Iterable, Iterator
@@ -78,6 +80,28 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     it once the block has written it; on an error ``path`` is left as it was."""
     with atomic_paths(path) as (tmp,):
         yield tmp
+
+
+def hard_link(source: str | os.PathLike[str], path: str | os.PathLike[str]) -> bool:
+    """Make ``path`` another name of the file ``source`` (a hard link: one copy on disk),
+    replacing ``path`` atomically (the link is made under a temporary name first). False,
+    with ``path`` as it was, where no link can be made (a file system without hard
+    links, another device): the caller then writes its own copy. Files written by
+    :func:`atomic_paths` get a new inode each time, so rewriting either name later leaves
+    the other as it was."""
+    source, path = Path(source), Path(path)
+    if path.exists() and not path.is_file():
+        raise OutputPathError(path, _not_a_file(path))
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.link")
+    try:
+        os.link(source, tmp)
+    except OSError:
+        return False
+    try:
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return True
 
 
 _FULL = (errno.ENOSPC, errno.EDQUOT)

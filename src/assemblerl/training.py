@@ -11,7 +11,8 @@ a killed one. A run directory holds::
     environment.json   per start (train, then each resume): package versions, CPU and
                        its vector path, threads (see :mod:`assemblerl.provenance`)
     best_model.zip     the policy of the best evaluation so far
-    final_model.zip    the policy at the end
+    final_model.zip    the policy at the end, the one metrics.csv's last row evaluated
+                       (the same file as best_model.zip when that row is the best)
     checkpoints/       the latest periodic checkpoint, taken between two rollouts:
                        step_<n>.zip (the model), step_<n>.rollout.json (random
                        generators and where every env stands, see
@@ -57,7 +58,7 @@ from assemblerl import rollout_state
 from assemblerl.env.assembly_env import AssemblyEnv
 from assemblerl.errors import AssemblerlError, seed_problem
 from assemblerl.evaluation import EpisodeResult, run_episode
-from assemblerl.files import atomic_path, check_output_folder
+from assemblerl.files import atomic_path, check_output_folder, hard_link
 from assemblerl.furniture.procedural import DEFAULT_FURNITURE
 from assemblerl.plugins import spec_basename
 from assemblerl.policy import policy_kwargs
@@ -543,6 +544,9 @@ class EvaluationCallback(BaseCallback):
     interrupted = False
     """Set by Ctrl-C (:func:`_stop_on_sigint`): stop after the current step."""
 
+    best_is_last = False
+    """Whether this process's last evaluation saved ``best_model.zip``."""
+
     def _on_step(self) -> bool:
         if self.interrupted:
             return False
@@ -551,7 +555,9 @@ class EvaluationCallback(BaseCallback):
         if steps >= self._next_eval:
             self._next_eval += self.config.eval_every
             keep_going = self.evaluate()
-        return keep_going
+        # the run ends at its last step, before PPO's update on this rollout: SB3's learn()
+        # would end with one that no evaluation sees, and run on to the rollout's end
+        return keep_going and steps < self.config.steps
 
     def _on_rollout_start(self) -> None:
         # between two rollouts (the last one's update done, no step of the next taken):
@@ -572,7 +578,8 @@ class EvaluationCallback(BaseCallback):
             self.logger.record(f"eval/{key}", row[key])
         best = self.state.get("best")
         score = (row["sr_a"], row["sr_con"], row["episode_reward"])
-        if best is None or score > tuple(best):
+        self.best_is_last = best is None or score > tuple(best)
+        if self.best_is_last:
             self.state["best"] = list(score)
             save_model(self.model, self.run_dir / BEST_MODEL)
         if row["sr_a"] >= 1.0 and self.state.get("first_solved_step") is None:
@@ -922,14 +929,23 @@ def _learn(
                 at = read_json(saved, "the checkpoint")["timesteps"] if saved.exists() else None
                 raise TrainingInterrupted(run_dir, model.num_timesteps, at)
         else:
-            # killed between the last checkpoint and the final model: finish without
-            # learning (a logger that writes nothing, which learn() would have set up)
+            # killed after a checkpoint at its last step (its steps lowered to it):
+            # finish without learning (a logger that writes nothing, which learn() would
+            # have set up), and without the killed run's rows after the checkpoint
             model.set_logger(Logger(folder=None, output_formats=[]))
             callback.init_callback(model)
             callback.num_timesteps = model.num_timesteps
+            _write_metrics(run_dir, callback.rows)
         if not callback.rows or callback.rows[-1]["timesteps"] < model.num_timesteps:
             callback.evaluate()
-        save_model(model, run_dir / FINAL_MODEL)
+        # what the last iteration recorded (its evaluation, the update before it): learn()
+        # writes the logs only at the end of a whole rollout
+        model.dump_logs()
+        # the last row evaluated the final policy (the run stops at its last step): when
+        # that row is the best, best_model.zip holds it already (126 MB for Liden)
+        best = run_dir / BEST_MODEL
+        if not (callback.best_is_last and hard_link(best, run_dir / FINAL_MODEL)):
+            save_model(model, run_dir / FINAL_MODEL)
         callback.write_summary()
     finally:
         env.close()
