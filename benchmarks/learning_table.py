@@ -21,8 +21,14 @@ import argparse
 import time
 from pathlib import Path
 
-from assemblerl.experiments import make_grid, run_grid
-from assemblerl.training import TrainConfig
+from assemblerl.provenance import pin_vector_path
+
+# as the assemblerl command does, before any module loads PyTorch and runs its first
+# operation: PyTorch's AVX2 kernels where the CPU has AVX2, unless ATEN_CPU_CAPABILITY is set
+pin_vector_path()
+
+from assemblerl.experiments import make_grid, run_grid  # noqa: E402
+from assemblerl.training import TrainConfig  # noqa: E402
 
 DEFAULT_LIBRARY = Path(__file__).resolve().parents[2] / "shared" / "furniture" / "assemblerl"
 

@@ -42,3 +42,54 @@ def test_machine_line_names_cpu_cores_kernels_commit_and_packages(monkeypatch):
     assert f"numba {metadata.version('numba')}" in line
     monkeypatch.setattr(provenance, "source_commit", lambda: None)
     assert "commit not a git checkout;" in provenance.machine_line()
+
+
+def test_the_vector_path_is_pinned_to_avx2_where_the_cpu_has_it_and_nothing_is_set():
+    environ = {}
+    assert provenance.pin_vector_path(environ, ["avx", "avx2", "avx512f"]) == "avx2"
+    assert environ == {"ATEN_CPU_CAPABILITY": "avx2"}
+    chosen = {"ATEN_CPU_CAPABILITY": "avx512"}  # the user's choice stays
+    assert provenance.pin_vector_path(chosen, ["avx2", "avx512f"]) is None
+    assert chosen == {"ATEN_CPU_CAPABILITY": "avx512"}
+    for flags in (["sse4_2", "avx"], []):  # no AVX2 (an older x86, another architecture)
+        environ = {}
+        assert provenance.pin_vector_path(environ, flags) is None and environ == {}
+
+
+def test_without_cpu_flags_nothing_is_pinned(monkeypatch):
+    monkeypatch.setattr(provenance, "cpu_vector_flags", lambda: None)  # not Linux
+    environ = {}
+    assert provenance.pin_vector_path(environ) is None and environ == {}
+
+
+def test_the_command_pins_the_path_before_pytorch_picks_its_kernels():
+    """The assemblerl command (console script and ``python -m assemblerl``) sets the
+    variable before its modules load PyTorch (they run PyTorch operations on import, and
+    PyTorch reads the variable once); a variable set by the user is left as it is."""
+    import os
+    import subprocess
+    import sys
+    from importlib import metadata
+
+    (script,) = metadata.entry_points(group="console_scripts", name="assemblerl")
+    assert script.value == "assemblerl.__main__:main"
+    probe = (
+        "import sys; sys.argv = ['assemblerl', 'library', 'list']\n"
+        "from assemblerl.__main__ import main\n"
+        "try:\n    main()\nexcept SystemExit:\n    pass\n"
+        "import os, torch\n"
+        "print(os.environ.get('ATEN_CPU_CAPABILITY'), torch.backends.cpu.get_cpu_capability())"
+    )
+    flags = provenance.cpu_vector_flags() or []
+    for preset, expected in ((None, "AVX2"), ("default", "DEFAULT")):
+        env = {k: v for k, v in os.environ.items() if k != "ATEN_CPU_CAPABILITY"}
+        if preset is not None:
+            env["ATEN_CPU_CAPABILITY"] = preset
+        done = subprocess.run(
+            [sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True
+        )
+        variable, capability = done.stdout.split()[-2:]
+        if preset is None and "avx2" not in flags:  # nothing to pin here
+            assert variable == "None"
+            continue
+        assert (variable, capability) == (preset or "avx2", expected)

@@ -9,7 +9,8 @@ its choices, can differ while every reward stays bitwise the same (the geometry 
 not depend on them). The README's main job is such a case. :func:`environment_record`
 is what a run directory keeps of this (``environment.json``), so two runs that differ
 can be told apart; ``ATEN_CPU_CAPABILITY`` (e.g. ``default`` or ``avx2``, set before
-Python starts) pins PyTorch's path, ``MKL_CBWR`` MKL's.
+PyTorch's first operation) pins PyTorch's path, ``MKL_CBWR`` MKL's. The ``assemblerl``
+command pins PyTorch's to AVX2 where the CPU has it (:func:`pin_vector_path`).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import platform
 import subprocess
 import sys
 import time
+from collections.abc import MutableMapping, Sequence
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -90,6 +92,34 @@ def cpu_vector_flags() -> list[str] | None:
     """Which of :data:`VECTOR_FLAGS` the CPU has (None where ``/proc/cpuinfo`` is not)."""
     flags = _cpuinfo("flags")
     return None if flags is None else [f for f in VECTOR_FLAGS if f in flags.split()]
+
+
+PINNED_VECTOR_PATH = "avx2"
+"""PyTorch's kernels that the ``assemblerl`` command runs on an x86 CPU with AVX2."""
+
+
+def pin_vector_path(
+    environ: MutableMapping[str, str] | None = None, flags: Sequence[str] | None = None
+) -> str | None:
+    """Set ``ATEN_CPU_CAPABILITY`` to :data:`PINNED_VECTOR_PATH` when the CPU has AVX2
+    and the variable is not set, so that a run on an AVX-512 machine is the run of an
+    AVX2 one: PyTorch would take its AVX-512 kernels there, whose floats differ in the
+    last bits, and after enough PPO updates so do the policy's choices (the README's
+    main job and its Lack table moved so between two hosts; pinned, they gave the same
+    steps on both). It costs nothing measurable here. The ``assemblerl`` command calls it
+    first: PyTorch reads the variable once, at its first operation, and the processes it
+    starts (grid and env workers) inherit it. Returns the value set, or None when
+    nothing was: the variable is set already (the user's choice, e.g. ``avx512`` for
+    PyTorch's own pick or ``default``), or the CPU has no AVX2 or no ``/proc/cpuinfo``
+    (other machines keep PyTorch's choice)."""
+    environ = os.environ if environ is None else environ
+    if "ATEN_CPU_CAPABILITY" in environ:
+        return None
+    flags = cpu_vector_flags() if flags is None else flags
+    if not flags or "avx2" not in flags:
+        return None
+    environ["ATEN_CPU_CAPABILITY"] = PINNED_VECTOR_PATH
+    return PINNED_VECTOR_PATH
 
 
 def source_commit() -> str | None:
