@@ -95,6 +95,19 @@ def test_local_pool_runs_each_cell_in_a_fresh_process():
 
 
 @pytest.mark.slow
+def test_ray_workers_get_the_pinned_vector_path(monkeypatch):
+    """Set after the Ray instance started (as on a cluster started elsewhere), the
+    variable still reaches the workers: the task carries it."""
+    monkeypatch.delenv("ATEN_CPU_CAPABILITY", raising=False)
+    with _ray_session(None, 1) as ray:
+        task = ray_task(ray, lambda: os.environ.get("ATEN_CPU_CAPABILITY"))
+        assert ray.get(task.remote()) is None
+        monkeypatch.setenv("ATEN_CPU_CAPABILITY", "avx2")
+        task = ray_task(ray, lambda: os.environ.get("ATEN_CPU_CAPABILITY"))
+        assert ray.get(task.remote()) == "avx2"
+
+
+@pytest.mark.slow
 def test_ray_runs_each_cell_in_a_fresh_process():
     with _ray_session(None, 2) as ray:
         task = ray_task(ray, lambda: os.getpid())  # (a builtin is no Ray task)

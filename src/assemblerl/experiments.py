@@ -462,8 +462,13 @@ def cell_pool(workers: int) -> ProcessPoolExecutor:
 
 def ray_task(ray: Any, fn: Callable[..., Any]) -> Any:
     """``fn`` as the Ray backend's task: one CPU, and a fresh worker process per call
-    (``max_calls=1``), for the reasons of :func:`cell_pool`."""
-    return ray.remote(num_cpus=1, max_calls=1)(fn)
+    (``max_calls=1``), for the reasons of :func:`cell_pool`. Its workers get this
+    process's ``ATEN_CPU_CAPABILITY`` (which the ``assemblerl`` command pins, see
+    :func:`~assemblerl.provenance.pin_vector_path`): a cluster's other machines, and a
+    Ray instance started before it was set, would run PyTorch's own pick."""
+    pinned = {k: os.environ[k] for k in ("ATEN_CPU_CAPABILITY",) if k in os.environ}
+    options = {"runtime_env": {"env_vars": pinned}} if pinned else {}
+    return ray.remote(num_cpus=1, max_calls=1, **options)(fn)
 
 
 def _write_record(grid_dir: Path, record: dict[str, Any]) -> None:
