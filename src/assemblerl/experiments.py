@@ -427,10 +427,15 @@ def _take(queue: Iterator[int], k: int) -> list[int]:
     return [i for _, i in zip(range(k), queue, strict=False)]
 
 
+def _ended(f: Future | None) -> bool:
+    """Whether the cell's future ran to its end (with a result or an error)."""
+    return f is not None and f.done() and not f.cancelled()
+
+
 def _first_failure(futures: Sequence[Future | None]) -> tuple[int, BaseException] | None:
     """The index and error of the first of ``futures`` (in cell order) that raised one."""
     for i, f in enumerate(futures):
-        if f is not None and f.done() and not f.cancelled() and f.exception() is not None:
+        if _ended(f) and f.exception() is not None:
             return i, f.exception()
     return None
 
@@ -438,8 +443,7 @@ def _first_failure(futures: Sequence[Future | None]) -> tuple[int, BaseException
 def _finished(futures: Sequence[Future | None], skipped: dict[int, Any]) -> int:
     """Cells finished: ``skipped`` (finished before, not None) or done without an error."""
     return sum(
-        skipped[i] is not None
-        or (f is not None and f.done() and not f.cancelled() and f.exception() is None)
+        skipped[i] is not None or (_ended(f) and f.exception() is None)
         for i, f in enumerate(futures)
     )
 
@@ -466,8 +470,8 @@ def ray_task(ray: Any, fn: Callable[..., Any]) -> Any:
     process's ``ATEN_CPU_CAPABILITY`` (which the ``assemblerl`` command pins, see
     :func:`~assemblerl.provenance.pin_vector_path`): a cluster's other machines, and a
     Ray instance started before it was set, would run PyTorch's own pick."""
-    pinned = {k: os.environ[k] for k in ("ATEN_CPU_CAPABILITY",) if k in os.environ}
-    options = {"runtime_env": {"env_vars": pinned}} if pinned else {}
+    path = os.environ.get("ATEN_CPU_CAPABILITY")
+    options = {} if path is None else {"runtime_env": {"env_vars": {"ATEN_CPU_CAPABILITY": path}}}
     return ray.remote(num_cpus=1, max_calls=1, **options)(fn)
 
 

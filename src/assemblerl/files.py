@@ -44,9 +44,8 @@ def atomic_paths(*paths: str | os.PathLike[str]) -> Iterator[list[Path]]:
     full disk is a :class:`NoSpaceError` naming the targets, whatever the writer in the
     block raised for it."""
     targets = [Path(p) for p in paths]
-    for path in targets:  # os.replace would put a plain file in place of a device or FIFO
-        if path.exists() and not path.is_file():
-            raise OutputPathError(path, _not_a_file(path))
+    for path in targets:
+        _check_replaceable(path)
     temps: list[Path] = []
     try:
         for path in targets:
@@ -90,8 +89,7 @@ def hard_link(source: str | os.PathLike[str], path: str | os.PathLike[str]) -> b
     :func:`atomic_paths` get a new inode each time, so rewriting either name later leaves
     the other as it was."""
     source, path = Path(source), Path(path)
-    if path.exists() and not path.is_file():
-        raise OutputPathError(path, _not_a_file(path))
+    _check_replaceable(path)
     tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.link")
     try:
         os.link(source, tmp)
@@ -102,6 +100,13 @@ def hard_link(source: str | os.PathLike[str], path: str | os.PathLike[str]) -> b
     finally:
         tmp.unlink(missing_ok=True)
     return True
+
+
+def _check_replaceable(path: Path) -> None:
+    """:class:`OutputPathError` unless ``path`` is absent or a regular file: ``os.replace``
+    would put a plain file in place of a device or FIFO."""
+    if path.exists() and not path.is_file():
+        raise OutputPathError(path, _not_a_file(path))
 
 
 _FULL = (errno.ENOSPC, errno.EDQUOT)
