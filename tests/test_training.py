@@ -153,18 +153,24 @@ def test_the_final_model_is_the_policy_the_last_evaluation_saw(steps, tmp_path, 
     assert _tensorboard_steps(run)["eval/sr_con"] == rows
 
 
-def _rewards_by_step(monkeypatch, sign):
-    """Evaluation rows whose reward is +-step: each row is the best so far (+1), or
-    only the first (-1)."""
+def _rig_rows(monkeypatch, overrides):
+    """Evaluation rows with the fields ``overrides(step)`` gives put in."""
     from assemblerl import training
 
     row = training._row
 
     def rigged(results, steps, seconds, env):
-        rigged = {"sr_a": 0.0, "sr_con": 0.0, "episode_reward": sign * steps}
-        return {**row(results, steps, seconds, env), **rigged}
+        return {**row(results, steps, seconds, env), **overrides(steps)}
 
     monkeypatch.setattr(training, "_row", rigged)
+
+
+def _rewards_by_step(monkeypatch, sign):
+    """Evaluation rows whose reward is +-step: each row is the best so far (+1), or
+    only the first (-1)."""
+    _rig_rows(
+        monkeypatch, lambda steps: {"sr_a": 0.0, "sr_con": 0.0, "episode_reward": sign * steps}
+    )
 
 
 @pytest.mark.slow
@@ -189,14 +195,7 @@ def test_a_final_model_that_is_the_best_is_the_same_file(tmp_path, monkeypatch):
 def test_a_run_stopped_when_solved_logs_its_solving_evaluation(tmp_path, monkeypatch):
     """learn() writes TensorBoard logs at the end of a whole rollout: the evaluation that
     stops a run mid-rollout was left out. Its policy is the best and the final one."""
-    from assemblerl import training
-
-    row = training._row
-
-    def solved_at_64(results, steps, seconds, env):
-        return {**row(results, steps, seconds, env), "sr_a": float(steps >= 64)}
-
-    monkeypatch.setattr(training, "_row", solved_at_64)
+    _rig_rows(monkeypatch, lambda steps: {"sr_a": float(steps >= 64)})  # solved at 64
     config = TrainConfig(steps=160, masked=True, stop_when_solved=True, **TINY)
     run = train(config, out=tmp_path, progress_bar=False)
     assert [r["timesteps"] for r in read_metrics(run)] == [32, 64]
@@ -523,8 +522,7 @@ def _same_run(a, b):
     bitwise."""
     keys = [k for k in read_metrics(a)[0] if k not in ("wall_time", "cache_hit_rate")]
     rows = [[[r[k] for k in keys] for r in read_metrics(d)] for d in (a, b)]
-    pa, pb = _params(a / FINAL_MODEL), _params(b / FINAL_MODEL)
-    return rows[0] == rows[1] and all(torch.equal(pa[k], pb[k]) for k in pa)
+    return rows[0] == rows[1] and _equal(_params(a / FINAL_MODEL), _params(b / FINAL_MODEL))
 
 
 @pytest.fixture(scope="module")
