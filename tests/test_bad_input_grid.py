@@ -331,6 +331,7 @@ def test_report_lists_where_the_runs_ran_and_names_a_corrupt_record(grid):
     section = text[text.index("## Where the runs ran") :]
     row = next(line for line in section.splitlines() if line.startswith("| 1 |"))
     assert record["torch_cpu_capability"] in row and record["packages"]["torch"] in row
+    assert f"| {record['float_fingerprint']} |" in row
     assert not record["cpu_id"] or f"[{record['cpu_id']}]" in row  # None off Linux
     assert "| 1 | not recorded" in section  # run2 has no record
     (grid / "run2" / "environment.json").write_text('{"cpu": "x"}')

@@ -93,3 +93,53 @@ def test_the_command_pins_the_path_before_pytorch_picks_its_kernels():
             assert variable == "None"
             continue
         assert (variable, capability) == (preset or "avx2", expected)
+
+
+def _fingerprint_in_a_process(**variables: str) -> str:
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("ATEN_CPU_CAPABILITY", "MKL_CBWR")}
+    probe = (
+        "import torch; torch.set_num_threads(1)\n"
+        "from assemblerl.provenance import float_fingerprint; print(float_fingerprint())"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", probe],
+        env={**env, **variables},
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return done.stdout.split()[-1]
+
+
+def test_the_float_fingerprint_is_the_same_for_the_same_process_and_in_the_record():
+    import torch
+
+    state = torch.get_rng_state()
+    first = provenance.float_fingerprint()
+    assert torch.equal(torch.get_rng_state(), state)  # made mid-run: draws nothing of it
+    assert len(first) == 16 and int(first, 16) >= 0
+    assert provenance.float_fingerprint() == first
+    assert provenance.environment_record()["float_fingerprint"] == first
+
+
+@pytest.mark.slow
+def test_the_float_fingerprint_tells_vector_and_mkl_paths_apart():
+    """The same host and packages run on other kernels give the network other floats
+    (the main job: solved at step 2304 on this host's default MKL path, at 1792 with
+    MKL_CBWR=AVX2, both on AVX2 kernels), and the fingerprint changes with them. On
+    another CPU MKL's default path may change the same way with no variable set, which
+    only the fingerprint shows."""
+    import torch
+
+    avx2 = "avx2" in (provenance.cpu_vector_flags() or [])
+    pinned = {"ATEN_CPU_CAPABILITY": "avx2"} if avx2 else {}
+    reference = _fingerprint_in_a_process(**pinned)
+    assert _fingerprint_in_a_process(**pinned) == reference  # another process, same path
+    if avx2:
+        assert _fingerprint_in_a_process(ATEN_CPU_CAPABILITY="default") != reference
+    if torch.backends.mkl.is_available():
+        assert _fingerprint_in_a_process(**pinned, MKL_CBWR="COMPATIBLE") != reference

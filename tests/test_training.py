@@ -19,6 +19,7 @@ from assemblerl.env import AssemblyEnv
 from assemblerl.errors import ArgumentError, UnknownFurnitureError
 from assemblerl.evaluation import evaluate_policy, run_episode
 from assemblerl.oracle import correct_sequences
+from assemblerl.provenance import float_fingerprint
 from assemblerl.training import (
     BEST_MODEL,
     CHECKPOINTS,
@@ -72,6 +73,12 @@ def test_run_directory_has_every_file(run_dir):
     assert record["packages"]["torch"] == metadata.version("torch")
     assert record["packages"]["stable-baselines3"] == metadata.version("stable-baselines3")
     assert record["torch_threads"] == TrainConfig().torch_threads and record["cpu"]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(record["torch_threads"])  # made where the run had set them
+    try:
+        assert record["float_fingerprint"] == float_fingerprint()
+    finally:
+        torch.set_num_threads(threads)
 
 
 @pytest.mark.slow

@@ -143,6 +143,59 @@ def source_commit() -> str | None:
         return None
 
 
+def _probe_values(*shape: int):
+    """Floats in [-1, 1) from integer hashing alone, so that the probe's inputs are the
+    same bits on every machine (no random generator, no vector path involved)."""
+    import torch
+
+    count = 1
+    for n in shape:
+        count *= n
+    index = torch.arange(count, dtype=torch.int64)
+    mixed = (index * 2654435761 + 12345) % (1 << 24)  # Knuth's multiplicative hash
+    return (mixed.to(torch.float32) / float(1 << 23) - 1.0).reshape(shape)  # exact
+
+
+def float_fingerprint() -> str:
+    """16 hex digits of a hash of operations the policy's training runs, on fixed inputs,
+    in this process (its vector path, MKL's code path, its thread count): two processes
+    with different fingerprints give the network different floats. Equal fingerprints
+    say only that the probed operations agree. What they cover, each seen to change with
+    the setting named (this machine, 2026-12-24): softmax and log-softmax (PyTorch's
+    AVX2, AVX-512 and no-vector kernels all differ), a seeded orthogonal initialisation
+    (SB3's policy init: a QR factorisation by MKL's LAPACK, which differs with
+    ``MKL_CBWR`` and with the number of threads, and a normal draw, which differs
+    without vector kernels), matrix products (MKL's GEMM) and two Adam steps. A few
+    milliseconds (a process's first Adam step costs about a second more where nothing
+    has imported what it needs, as SB3 has in a training); made with the record, after
+    the run has set its threads."""
+    import hashlib
+
+    import torch
+
+    h = hashlib.sha256()
+    x, w, b = _probe_values(84, 256), _probe_values(256, 64) / 16, _probe_values(64)
+    with torch.no_grad():
+        y = torch.addmm(b, x, w)
+        batch = torch.bmm(_probe_values(4, 84, 84).gt(0.5).float(), x.expand(4, 84, 256))
+        init = torch.nn.init.orthogonal_(
+            torch.empty(64, 256), generator=torch.Generator().manual_seed(0)
+        )
+        outputs = [y, batch, torch.softmax(y, -1), torch.log_softmax(y, -1), torch.tanh(y), init]
+    # plain tensors, not an nn.Linear, whose init would draw from the global generator
+    # (the record is made in the middle of a run; its draws must stay the run's)
+    weight, bias = w.T.clone().requires_grad_(), b.clone().requires_grad_()
+    optimiser = torch.optim.Adam([weight, bias], lr=1e-3)
+    for _ in range(2):
+        optimiser.zero_grad()
+        torch.tanh(torch.nn.functional.linear(x, weight, bias)).square().mean().backward()
+        optimiser.step()
+    outputs += [weight.detach(), bias.detach()]
+    for output in outputs:
+        h.update(output.contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
 def environment_record() -> dict[str, Any]:
     """A JSON-ready description of this process's machine and software stack."""
     import torch  # imported here: the record is also made where torch is loaded anyway
@@ -164,6 +217,7 @@ def environment_record() -> dict[str, Any]:
         "cpu_count": os.cpu_count(),
         "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "torch_threads": torch.get_num_threads(),
+        "float_fingerprint": float_fingerprint(),
         "numba_threads": numba_threads,
         "packages": {name: _version(name) for name in PACKAGES},
         "variables": {k: os.environ[k] for k in ENV_VARIABLES if k in os.environ},

@@ -451,12 +451,14 @@ def _environment_of(run_dir: Path) -> dict[str, Any] | None:
 def _environments(records: list[RunRecord]) -> str:
     """Where the runs ran, one row per distinct machine and software stack: policies
     trained on other vector paths or package versions need not agree (see
-    :mod:`assemblerl.provenance`), so a grid spread over machines says so."""
+    :mod:`assemblerl.provenance`), so a grid spread over machines says so. The float
+    fingerprint (:func:`~assemblerl.provenance.float_fingerprint`) tells apart stacks
+    that the other columns do not, e.g. MKL's code paths."""
     groups: dict[tuple, int] = defaultdict(int)
     for r in records:
         env = _environment_of(r.run_dir)
         if env is None:
-            groups[("not recorded (trained before runs kept environment.json)",) + ("",) * 4] += 1
+            groups[("not recorded (trained before runs kept environment.json)",) + ("",) * 5] += 1
             continue
         flags = env.get("cpu_vector_flags") or []
         packages = env.get("packages") or {}
@@ -465,13 +467,15 @@ def _environments(records: list[RunRecord]) -> str:
             short_commit(env.get("source_commit")),
             f"{cpu_label(env.get('cpu', '?'), env.get('cpu_id'))} ({' '.join(flags)})",
             str(env.get("torch_cpu_capability", "?")),
+            str(env.get("float_fingerprint") or "-"),  # "-": recorded before it was kept
             ", ".join(f"{k}={v}" for k, v in sorted((env.get("variables") or {}).items())) or "-",
             versions,
         )
         groups[key] += 1
     lines = [
-        "| runs | source commit | CPU (vector flags) | PyTorch kernels | variables | packages |",
-        "|---|---|---|---|---|---|",
+        "| runs | source commit | CPU (vector flags) | PyTorch kernels | float fingerprint "
+        "| variables | packages |",
+        "|---|---|---|---|---|---|---|",
     ]
     for key, count in sorted(groups.items(), key=lambda kv: -kv[1]):
         lines.append(f"| {count} | " + " | ".join(key) + " |")
