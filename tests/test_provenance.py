@@ -95,14 +95,14 @@ def test_the_command_pins_the_path_before_pytorch_picks_its_kernels():
         assert (variable, capability) == (preset or "avx2", expected)
 
 
-def _fingerprint_in_a_process(**variables: str) -> str:
+def _fingerprint_in_a_process(threads: int = 1, **variables: str) -> str:
     import os
     import subprocess
     import sys
 
     env = {k: v for k, v in os.environ.items() if k not in ("ATEN_CPU_CAPABILITY", "MKL_CBWR")}
     probe = (
-        "import torch; torch.set_num_threads(1)\n"
+        f"import torch; torch.set_num_threads({threads})\n"
         "from assemblerl.provenance import float_fingerprint; print(float_fingerprint())"
     )
     done = subprocess.run(
@@ -143,3 +143,35 @@ def test_the_float_fingerprint_tells_vector_and_mkl_paths_apart():
         assert _fingerprint_in_a_process(ATEN_CPU_CAPABILITY="default") != reference
     if torch.backends.mkl.is_available():
         assert _fingerprint_in_a_process(**pinned, MKL_CBWR="COMPATIBLE") != reference
+
+
+@pytest.mark.slow
+def test_the_environment_command_shows_what_a_training_of_the_command_records():
+    """``assemblerl environment`` runs on the command's pinned path with train's threads:
+    its fingerprint is the one a ``train`` here writes into environment.json."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("ATEN_CPU_CAPABILITY", "MKL_CBWR")}
+    done = subprocess.run(
+        [sys.executable, "-m", "assemblerl", "environment", "--json"],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    record = json.loads(done.stdout)
+    pinned = {"ATEN_CPU_CAPABILITY": "avx2"} if "avx2" in (record["cpu_vector_flags"] or []) else {}
+    assert record["variables"].get("ATEN_CPU_CAPABILITY") == pinned.get("ATEN_CPU_CAPABILITY")
+    assert record["torch_threads"] == 1  # TrainConfig().torch_threads
+    assert record["float_fingerprint"] == _fingerprint_in_a_process(**pinned)
+    table = subprocess.run(
+        [sys.executable, "-m", "assemblerl", "environment", "--threads", "2"],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    assert "torch 2," in table and _fingerprint_in_a_process(2, **pinned) in table

@@ -255,6 +255,52 @@ def export(
     console.print(f"wrote {escape(str(path))}")
 
 
+@app.command("environment")
+def environment(
+    threads: Annotated[
+        int | None,
+        typer.Option(
+            "--threads",
+            min=1,
+            help="PyTorch threads for the float fingerprint [default: train's torch_threads].",
+        ),
+    ] = None,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print the whole record as JSON.")
+    ] = False,
+) -> None:
+    """What a run's environment.json would record here (CPU, PyTorch's kernels, the float
+    fingerprint, packages): compare two machines before training on them."""
+    import json
+
+    import torch
+
+    from assemblerl.provenance import environment_record
+    from assemblerl.training import TrainConfig
+
+    torch.set_num_threads(threads or TrainConfig().torch_threads)  # as a training sets them
+    record = environment_record()
+    if as_json:
+        print(json.dumps(record, indent=2))
+        return
+    table = Table(show_header=False, box=None)
+    packages = ", ".join(f"{k} {v}" for k, v in record["packages"].items() if v)
+    variables = ", ".join(f"{k}={v}" for k, v in record["variables"].items()) or "-"
+    rows = [
+        ("CPU", f"{record['cpu']} [{record['cpu_id'] or 'no id'}], {record['cpu_count']} cores"),
+        ("vector flags", " ".join(record["cpu_vector_flags"] or []) or "-"),
+        ("PyTorch kernels", str(record["torch_cpu_capability"])),
+        ("threads", f"torch {record['torch_threads']}, numba {record['numba_threads']}"),
+        ("float fingerprint", record["float_fingerprint"]),
+        ("variables", variables),
+        ("source commit", str(record["source_commit"] or "not a git checkout")),
+        ("packages", packages),
+    ]
+    for name, value in rows:
+        table.add_row(name, escape(value))
+    console.print(table)
+
+
 app.command("train")(train_command)
 app.command("evaluate")(evaluate_command)
 app.command("benchmark")(benchmark_command)
