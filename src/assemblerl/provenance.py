@@ -8,9 +8,12 @@ code path by CPU, so the policy's floating-point results, and after enough PPO u
 its choices, can differ while every reward stays bitwise the same (the geometry does
 not depend on them). The README's main job is such a case. :func:`environment_record`
 is what a run directory keeps of this (``environment.json``), so two runs that differ
-can be told apart; ``ATEN_CPU_CAPABILITY`` (e.g. ``default`` or ``avx2``, set before
-PyTorch's first operation) pins PyTorch's path, ``MKL_CBWR`` MKL's. The ``assemblerl``
-command pins PyTorch's to AVX2 where the CPU has it (:func:`pin_vector_path`).
+can be told apart, and its :func:`float_fingerprint` shows whether two stacks gave some
+of the network's operations the same floats. ``ATEN_CPU_CAPABILITY`` (e.g. ``default`` or
+``avx2``, set before PyTorch's first operation) pins PyTorch's path, ``MKL_CBWR`` MKL's
+(a fixed branch on Intel CPUs only: on others MKL's documentation says it takes its
+``AUTO`` branch). The ``assemblerl`` command pins PyTorch's to AVX2 where the CPU has it
+(:func:`pin_vector_path`) and leaves MKL's to MKL.
 """
 
 from __future__ import annotations
@@ -159,8 +162,10 @@ def _probe_values(*shape: int):
 def float_fingerprint() -> str:
     """16 hex digits of a hash of operations the policy's training runs, on fixed inputs,
     in this process (its vector path, MKL's code path, its thread count): two processes
-    with different fingerprints give the network different floats. Equal fingerprints
-    say only that the probed operations agree. What they cover, each seen to change with
+    with different fingerprints ran these operations, the policy's initialisation among
+    them, on different floats, whatever the other fields of the record say; equal
+    fingerprints say only that the probed operations agree. What they cover, each seen
+    to change with
     the setting named (this machine, 2026-12-24): softmax and log-softmax (PyTorch's
     AVX2, AVX-512 and no-vector kernels all differ), a seeded orthogonal initialisation
     (SB3's policy init: a QR factorisation by MKL's LAPACK, which differs with
