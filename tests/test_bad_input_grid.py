@@ -339,3 +339,107 @@ def test_report_lists_where_the_runs_ran_and_names_a_corrupt_record(grid):
         (grid / name).unlink()
     _failed(_report(grid), str(grid / "run2" / "environment.json"), "environment records")
     _nothing_written(grid)
+
+
+# --------------------------------------------------------------------------- compare
+
+
+def _compare(*paths):
+    result = runner.invoke(app, ["compare", *map(str, paths)])
+    assert "Traceback" not in result.output
+    return result
+
+
+def test_compare_a_grid_with_its_own_results_csv(grid):
+    assert _report(grid).exit_code == 0
+    result = _compare(grid, grid / "results.csv")
+    assert result.exit_code == 0, result.output
+    assert "2 cells in both: 2 ended the same, 0 differently" in " ".join(result.output.split())
+
+
+def test_compare_names_the_cells_that_ended_differently(grid, tmp_path):
+    import shutil
+
+    other = tmp_path / "other"
+    shutil.copytree(grid, other)
+    summary_path = other / "run2" / SUMMARY_FILE
+    summary = json.loads(summary_path.read_text())
+    summary["last_evaluation"]["sr_con"] = 1.0
+    summary["first_solved_step"] = 64
+    summary["wall_time"] = 99.0  # seconds are not compared
+    summary_path.write_text(json.dumps(summary))
+    (other / "run1" / SUMMARY_FILE).write_text(
+        (grid / "run1" / SUMMARY_FILE).read_text().replace("3.5", "7.0")
+    )
+    _run(other, "run3", seed=1)
+    result = _compare(grid, other)
+    assert result.exit_code == 1, result.output
+    row = next(line for line in result.output.splitlines() if "run2" in line)
+    assert "0.500 / 1.000" in row and "- / 64" in row and "run1" not in result.output
+    text = " ".join(result.output.split())
+    assert "2 cells in both: 1 ended the same, 1 differently" in text
+    assert f"0 only in {grid}, 1 only in {other}" in text
+
+
+def test_compare_shows_values_apart_beyond_the_digits_shown(grid, tmp_path):
+    import shutil
+
+    other = tmp_path / "other"
+    shutil.copytree(grid, other)
+    path = other / "run1" / SUMMARY_FILE
+    summary = json.loads(path.read_text())
+    summary["last_evaluation"]["sr_con"] = 0.5000001
+    path.write_text(json.dumps(summary))
+    result = _compare(grid, other)
+    assert result.exit_code == 1 and "0.5 / 0.5000001" in result.output
+
+
+@pytest.mark.parametrize(
+    ("mutate", "fragments"),
+    [
+        (lambda h, a, b: "a,b\n1,2\n", ["not a results.csv of `assemblerl report`", "'run_dir'"]),
+        (
+            lambda h, a, b: "\n".join([h, a.replace(",4,", ",x,", 1), b]),
+            ["line 2", "'n_parts' must be a whole number >= 2, got 'x'"],
+        ),
+        (
+            lambda h, a, b: "\n".join([h, a, b.replace(",4,0.5,", ",4,1.5,", 1)]),
+            ["line 3", "'sr_con' must be a number in [0, 1], got '1.5'"],
+        ),
+        (lambda h, a, b: "\n".join([h, a, a]), ["two runs named 'run1'"]),
+    ],
+)
+def test_compare_names_a_bad_results_csv(grid, tmp_path, mutate, fragments):
+    assert _report(grid).exit_code == 0
+    header, first, second = (grid / "results.csv").read_text().splitlines()
+    bad = tmp_path / "bad.csv"
+    bad.write_text(mutate(header, first, second) + "\n")
+    _failed(_compare(bad, grid), str(bad), *fragments)
+
+
+def test_compare_names_a_missing_input(grid, tmp_path):
+    _failed(_compare(tmp_path / "nope", grid), str(tmp_path / "nope"), "no such grid folder")
+
+
+@pytest.mark.parametrize("folder", ["results_tables", "results_8192"])
+def test_the_results_kept_in_the_docs_read_back(folder):
+    from pathlib import Path
+
+    from assemblerl.report import compare_results, read_results
+
+    path = Path(__file__).resolve().parents[1] / "docs" / folder / "results.csv"
+    records = read_results(path)
+    assert len(records) == {"results_tables": 297, "results_8192": 297}[folder]
+    assert {r.reward for r in records} == {
+        "assemblerl",
+        "assemblerl-plus",
+        "bl1",
+        "bl2",
+        "cd",
+        "delta-cd",
+        "cor",
+        "cmp",
+        "sparse",
+    }
+    found = compare_results(records, records)
+    assert len(found.same) == len(records) and not found.differ

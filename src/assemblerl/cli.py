@@ -16,6 +16,7 @@ from assemblerl.cli_console import fail as _fail
 from assemblerl.cli_encoder import encoder_app
 from assemblerl.cli_run import (
     benchmark_command,
+    compare_command,
     evaluate_command,
     report_command,
     train_command,
@@ -305,6 +306,7 @@ app.command("train")(train_command)
 app.command("evaluate")(evaluate_command)
 app.command("benchmark")(benchmark_command)
 app.command("report")(report_command)
+app.command("compare")(compare_command)
 app.command("assemble")(assemble_command)
 library_app.command("plan")(plan_command)
 app.command("audit")(audit_command)

@@ -272,6 +272,54 @@ def benchmark_command(
     )
 
 
+def compare_command(
+    results: Annotated[Path, typer.Argument(help="A grid folder or a results.csv.")],
+    reference: Annotated[
+        Path, typer.Argument(help="The grid folder or results.csv to compare it with.")
+    ],
+) -> None:
+    """Which cells of two grids ended differently (steps run, first correct assembly,
+    SR_con, SR_a), matched by run name; exit code 1 when any did."""
+    from assemblerl.report import COMPARED, compare_results, read_results
+
+    try:
+        found = compare_results(
+            read_results(results), read_results(reference), (str(results), str(reference))
+        )
+    except (AssemblerlError, ValueError) as exc:
+        _fail(exc)
+    if found.differ:
+        table = Table(title=f"cells that differ ({results} / {reference})")
+        table.add_column("run")
+        for name in COMPARED:
+            table.add_column(name)
+
+        def shown(value: object) -> str:
+            return (
+                "-" if value is None else f"{value:.3f}" if isinstance(value, float) else str(value)
+            )
+
+        for name, mine, theirs in found.differ:
+            cells = []
+            for f in COMPARED:
+                u, v = getattr(mine, f), getattr(theirs, f)
+                x, y = shown(u), shown(v)
+                if x == y and u != v:  # apart beyond the digits shown
+                    x, y = repr(u), repr(v)
+                cells.append(x if u == v else f"{x} / {y}")
+            table.add_row(name, *cells)
+        console.print(table)
+    shared = len(found.same) + len(found.differ)
+    console.print(
+        f"{shared} cells in both: {len(found.same)} ended the same, {len(found.differ)} "
+        f"differently ({', '.join(COMPARED)}); {len(found.only_first)} only in {results}, "
+        f"{len(found.only_second)} only in {reference}",
+        soft_wrap=True,
+    )
+    if found.differ:
+        raise typer.Exit(1)
+
+
 def report_command(
     grid_dir: Annotated[Path, typer.Argument(help="Grid directory of `assemblerl benchmark`.")],
     out: Annotated[

@@ -299,6 +299,120 @@ def write_csv(records: list[RunRecord], path: Path) -> None:
     atomic_write_text(path, _csv_text(records))
 
 
+_CSV_KINDS = {
+    "furniture": "name",
+    "reward": "name",
+    "seed": "int",
+    "n_parts": "parts",
+    "sr_con": "rate",
+    "sr_a": "rate",
+    "timesteps": "count",
+    "wall_time": "seconds",
+    "first_solved_step": "count",
+    "first_solved_seconds": "seconds",
+    "run_dir": "name",
+}
+_CSV_OPTIONAL = ("first_solved_step", "first_solved_seconds")
+
+
+def _number(text: str) -> int | float | str:
+    try:
+        return int(text)
+    except ValueError:
+        try:
+            return float(text)
+        except ValueError:
+            return text
+
+
+def read_results_csv(path: str | Path) -> list[RunRecord]:
+    """The records of a ``results.csv`` that :func:`write_report` wrote (a grid's, or one
+    kept in the docs); :class:`ReportError` names the file, the row and the column at
+    fault."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ReportError(f"{path}: cannot read the results ({exc})") from exc
+    reader = csv.DictReader(io.StringIO(text))
+    missing = [f for f in CSV_FIELDS if f not in (reader.fieldnames or [])]
+    if missing:
+        raise ReportError(f"{path}: not a results.csv of `assemblerl report` (no {missing})")
+    records = []
+    for line, row in enumerate(reader, start=2):
+        values: dict[str, Any] = {}
+        for field_name, kind in _CSV_KINDS.items():
+            raw = (row.get(field_name) or "").strip()
+            if raw == "" and field_name in _CSV_OPTIONAL:
+                values[field_name] = None
+                continue
+            value = raw if kind == "name" else _number(raw)
+            if not _valid(value, kind):
+                raise ReportError(
+                    f"{path}, line {line}: {field_name!r} must be {_KINDS[kind]}, got {raw!r}"
+                )
+            values[field_name] = value
+        values["run_dir"] = Path(values["run_dir"])
+        records.append(RunRecord(**values))
+    return records
+
+
+def read_results(source: str | Path) -> list[RunRecord]:
+    """The runs of a grid folder (as :func:`collect`) or of a ``results.csv``."""
+    source = Path(source)
+    if source.is_dir():
+        return collect(source)
+    if not source.exists():
+        raise ReportError(f"{source}: no such grid folder or results.csv")
+    return read_results_csv(source)
+
+
+COMPARED = ("n_parts", "timesteps", "first_solved_step", "sr_con", "sr_a")
+"""What two grids' cells are compared on: how each ended (the seconds differ by machine
+and load, so they are not)."""
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Cells of two grids matched by run name (furniture, reward, algorithm, seed)."""
+
+    same: list[str]
+    differ: list[tuple[str, RunRecord, RunRecord]]
+    only_first: list[str]
+    only_second: list[str]
+
+
+def _by_run(records: list[RunRecord], source: object) -> dict[str, RunRecord]:
+    cells: dict[str, RunRecord] = {}
+    for r in records:
+        name = r.run_dir.name
+        if name in cells:
+            raise ReportError(f"{source}: two runs named {name!r}")
+        cells[name] = r
+    return cells
+
+
+def compare_results(
+    first: list[RunRecord], second: list[RunRecord], names: tuple[str, str] = ("first", "second")
+) -> Comparison:
+    """Match the cells of two grids by run name and compare how they ended
+    (:data:`COMPARED`, exactly: the same run on the same floats gives the same numbers)."""
+    a, b = _by_run(first, names[0]), _by_run(second, names[1])
+    shared = sorted(a.keys() & b.keys())
+    differ = [
+        (n, a[n], b[n])
+        for n in shared
+        if any(getattr(a[n], f) != getattr(b[n], f) for f in COMPARED)
+    ]
+    differing = {n for n, _, _ in differ}
+    return Comparison(
+        same=[n for n in shared if n not in differing],
+        differ=differ,
+        only_first=sorted(a.keys() - b.keys()),
+        only_second=sorted(b.keys() - a.keys()),
+    )
+
+
 def mean_curve(
     curves: list[list[dict[str, float]]], key: str = "sr_con"
 ) -> tuple[list[float], list[float]]:
