@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from assemblerl.cli_console import (
@@ -279,7 +280,8 @@ def compare_command(
     ],
 ) -> None:
     """Which cells of two grids ended differently (steps run, first correct assembly,
-    SR_con, SR_a), matched by run name; exit code 1 when any did."""
+    SR_con, SR_a), matched by run name; exit code 1 when any did. A grid folder's runs
+    are read as `report` reads them, unfinished ones at their last evaluation."""
     from assemblerl.report import COMPARED, compare_results, read_results
 
     try:
@@ -289,7 +291,7 @@ def compare_command(
     except (AssemblerlError, ValueError) as exc:
         _fail(exc)
     if found.differ:
-        table = Table(title=f"cells that differ ({results} / {reference})")
+        table = Table(title=escape(f"cells that differ ({results} / {reference})"))
         table.add_column("run")
         for name in COMPARED:
             table.add_column(name)
@@ -311,9 +313,11 @@ def compare_command(
         console.print(table)
     shared = len(found.same) + len(found.differ)
     console.print(
-        f"{shared} cells in both: {len(found.same)} ended the same, {len(found.differ)} "
-        f"differently ({', '.join(COMPARED)}); {len(found.only_first)} only in {results}, "
-        f"{len(found.only_second)} only in {reference}",
+        escape(
+            f"{shared} cells in both: {len(found.same)} ended the same, {len(found.differ)} "
+            f"differently ({', '.join(COMPARED)}); {len(found.only_first)} only in "
+            f"{results}, {len(found.only_second)} only in {reference}"
+        ),
         soft_wrap=True,
     )
     if found.differ:
