@@ -334,6 +334,12 @@ def test_report_lists_where_the_runs_ran_and_names_a_corrupt_record(grid):
     assert f"| {record['float_fingerprint']} |" in row
     assert not record["cpu_id"] or f"[{record['cpu_id']}]" in row  # None off Linux
     assert "| 1 | not recorded" in section  # run2 has no record
+    older = {k: v for k, v in record.items() if k != "float_fingerprint"}  # before it was kept
+    (grid / "run2" / "environment.json").write_text(json.dumps([older]))
+    for name in REPORT_FILES:
+        (grid / name).unlink()
+    assert _report(grid).exit_code == 0
+    assert f"| {record['torch_cpu_capability']} | - |" in (grid / "report.md").read_text()
     (grid / "run2" / "environment.json").write_text('{"cpu": "x"}')
     for name in REPORT_FILES:
         (grid / name).unlink()
