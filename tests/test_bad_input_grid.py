@@ -449,3 +449,4 @@ def test_the_results_kept_in_the_docs_read_back(folder):
     }
     found = compare_results(records, records)
     assert len(found.same) == len(records) and not found.differ
+    assert all(type(r.seed) is int and type(r.sr_con) is float for r in records)

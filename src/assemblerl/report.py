@@ -351,6 +351,10 @@ def read_results_csv(path: str | Path) -> list[RunRecord]:
                 raise ReportError(
                     f"{path}, line {line}: {field_name!r} must be {_KINDS[kind]}, got {raw!r}"
                 )
+            if kind in ("int", "count", "parts"):
+                value = int(value)  # "4.0" is read as 4, as in a record
+            elif kind != "name":
+                value = float(value)
             values[field_name] = value
         values["run_dir"] = Path(values["run_dir"])
         records.append(RunRecord(**values))
