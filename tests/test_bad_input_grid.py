@@ -363,20 +363,30 @@ def test_compare_a_grid_with_its_own_results_csv(grid):
     assert "2 cells in both: 2 ended the same, 0 differently" in " ".join(result.output.split())
 
 
-def test_compare_names_the_cells_that_ended_differently(grid, tmp_path):
+def _copy_with(grid, folder, run, last=None, **summary_changes):
+    """A copy of ``grid`` in ``folder`` whose ``run`` has its summary (and the
+    ``last_evaluation`` in it) changed."""
     import shutil
 
-    other = tmp_path / "other"
-    shutil.copytree(grid, other)
-    summary_path = other / "run2" / SUMMARY_FILE
-    summary = json.loads(summary_path.read_text())
-    summary["last_evaluation"]["sr_con"] = 1.0
-    summary["first_solved_step"] = 64
-    summary["wall_time"] = 99.0  # seconds are not compared
-    summary_path.write_text(json.dumps(summary))
-    (other / "run1" / SUMMARY_FILE).write_text(
-        (grid / "run1" / SUMMARY_FILE).read_text().replace("3.5", "7.0")
+    shutil.copytree(grid, folder)
+    path = folder / run / SUMMARY_FILE
+    summary = json.loads(path.read_text()) | summary_changes
+    summary["last_evaluation"] |= last or {}
+    path.write_text(json.dumps(summary))
+    return folder
+
+
+def test_compare_names_the_cells_that_ended_differently(grid, tmp_path):
+    other = _copy_with(
+        grid,
+        tmp_path / "other",
+        "run2",
+        last={"sr_con": 1.0},
+        first_solved_step=64,
+        wall_time=99.0,  # seconds are not compared
     )
+    path = other / "run1" / SUMMARY_FILE
+    path.write_text(path.read_text().replace("3.5", "7.0"))
     _run(other, "run3", seed=1)
     result = _compare(grid, other)
     assert result.exit_code == 1, result.output
@@ -388,14 +398,7 @@ def test_compare_names_the_cells_that_ended_differently(grid, tmp_path):
 
 
 def test_compare_shows_values_apart_beyond_the_digits_shown(grid, tmp_path):
-    import shutil
-
-    other = tmp_path / "other"
-    shutil.copytree(grid, other)
-    path = other / "run1" / SUMMARY_FILE
-    summary = json.loads(path.read_text())
-    summary["last_evaluation"]["sr_con"] = 0.5000001
-    path.write_text(json.dumps(summary))
+    other = _copy_with(grid, tmp_path / "other", "run1", last={"sr_con": 0.5000001})
     result = _compare(grid, other)
     assert result.exit_code == 1 and "0.5 / 0.5000001" in result.output
 
