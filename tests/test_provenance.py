@@ -1,5 +1,8 @@
 """What a run directory's environment.json keeps of the machine."""
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -29,7 +32,6 @@ def test_record_has_this_machines_cpu_id():
 
 
 def test_machine_line_names_cpu_cores_kernels_commit_and_packages(monkeypatch):
-    import os
     from importlib import metadata
 
     import torch
@@ -62,13 +64,21 @@ def test_without_cpu_flags_nothing_is_pinned(monkeypatch):
     assert provenance.pin_vector_path(environ) is None and environ == {}
 
 
+def _python(*args: str, **variables: str) -> str:
+    """stdout of this Python run with ``args``, in this environment without its
+    ``ATEN_CPU_CAPABILITY`` and ``MKL_CBWR`` but with ``variables``."""
+    unset = ("ATEN_CPU_CAPABILITY", "MKL_CBWR")
+    env = {k: v for k, v in os.environ.items() if k not in unset} | variables
+    done = subprocess.run(
+        [sys.executable, *args], env=env, capture_output=True, text=True, check=True
+    )
+    return done.stdout
+
+
 def test_the_command_pins_the_path_before_pytorch_picks_its_kernels():
     """The assemblerl command (console script and ``python -m assemblerl``) sets the
     variable before its modules load PyTorch (they run PyTorch operations on import, and
     PyTorch reads the variable once); a variable set by the user is left as it is."""
-    import os
-    import subprocess
-    import sys
     from importlib import metadata
 
     (script,) = metadata.entry_points(group="console_scripts", name="assemblerl")
@@ -82,13 +92,8 @@ def test_the_command_pins_the_path_before_pytorch_picks_its_kernels():
     )
     flags = provenance.cpu_vector_flags() or []
     for preset, expected in ((None, "AVX2"), ("default", "DEFAULT")):
-        env = {k: v for k, v in os.environ.items() if k != "ATEN_CPU_CAPABILITY"}
-        if preset is not None:
-            env["ATEN_CPU_CAPABILITY"] = preset
-        done = subprocess.run(
-            [sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True
-        )
-        variable, capability = done.stdout.split()[-2:]
+        chosen = {} if preset is None else {"ATEN_CPU_CAPABILITY": preset}
+        variable, capability = _python("-c", probe, **chosen).split()[-2:]
         if preset is None and "avx2" not in flags:  # nothing to pin here
             assert variable == "None"
             continue
@@ -96,23 +101,11 @@ def test_the_command_pins_the_path_before_pytorch_picks_its_kernels():
 
 
 def _fingerprint_in_a_process(threads: int = 1, **variables: str) -> str:
-    import os
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if k not in ("ATEN_CPU_CAPABILITY", "MKL_CBWR")}
     probe = (
         f"import torch; torch.set_num_threads({threads})\n"
         "from assemblerl.provenance import float_fingerprint; print(float_fingerprint())"
     )
-    done = subprocess.run(
-        [sys.executable, "-c", probe],
-        env={**env, **variables},
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    return done.stdout.split()[-1]
+    return _python("-c", probe, **variables).split()[-1]
 
 
 def test_the_float_fingerprint_is_the_same_for_the_same_process_and_in_the_record():
@@ -150,28 +143,11 @@ def test_the_environment_command_shows_what_a_training_of_the_command_records():
     """``assemblerl environment`` runs on the command's pinned path with train's threads:
     its fingerprint is the one a ``train`` here writes into environment.json."""
     import json
-    import os
-    import subprocess
-    import sys
 
-    env = {k: v for k, v in os.environ.items() if k not in ("ATEN_CPU_CAPABILITY", "MKL_CBWR")}
-    done = subprocess.run(
-        [sys.executable, "-m", "assemblerl", "environment", "--json"],
-        env=env,
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    record = json.loads(done.stdout)
+    record = json.loads(_python("-m", "assemblerl", "environment", "--json"))
     pinned = {"ATEN_CPU_CAPABILITY": "avx2"} if "avx2" in (record["cpu_vector_flags"] or []) else {}
     assert record["variables"].get("ATEN_CPU_CAPABILITY") == pinned.get("ATEN_CPU_CAPABILITY")
     assert record["torch_threads"] == 1  # TrainConfig().torch_threads
     assert record["float_fingerprint"] == _fingerprint_in_a_process(**pinned)
-    table = subprocess.run(
-        [sys.executable, "-m", "assemblerl", "environment", "--threads", "2"],
-        env=env,
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout
+    table = _python("-m", "assemblerl", "environment", "--threads", "2")
     assert "torch 2," in table and _fingerprint_in_a_process(2, **pinned) in table

@@ -276,7 +276,7 @@ def environment(
 
     import torch
 
-    from assemblerl.provenance import environment_record
+    from assemblerl.provenance import cpu_label, environment_record
     from assemblerl.training import TrainConfig
 
     torch.set_num_threads(threads or TrainConfig().torch_threads)  # as a training sets them
@@ -288,7 +288,7 @@ def environment(
     packages = ", ".join(f"{k} {v}" for k, v in record["packages"].items() if v)
     variables = ", ".join(f"{k}={v}" for k, v in record["variables"].items()) or "-"
     rows = [
-        ("CPU", f"{record['cpu']} [{record['cpu_id'] or 'no id'}], {record['cpu_count']} cores"),
+        ("CPU", f"{cpu_label(record['cpu'], record['cpu_id'])}, {record['cpu_count']} cores"),
         ("vector flags", " ".join(record["cpu_vector_flags"] or []) or "-"),
         ("PyTorch kernels", str(record["torch_cpu_capability"])),
         ("threads", f"torch {record['torch_threads']}, numba {record['numba_threads']}"),
