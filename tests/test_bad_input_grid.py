@@ -376,6 +376,18 @@ def _copy_with(grid, folder, run, last=None, **summary_changes):
     return folder
 
 
+def _differing(output):
+    """The (run, value, results, reference) rows of compare's table, each row's run
+    filled in from the row above where the table leaves it blank."""
+    rows, run = [], None
+    for line in output.splitlines():
+        cells = [c.strip() for c in line.split("│")[1:-1]]
+        if len(cells) == 4:
+            run = cells[0] or run
+            rows.append((run, *cells[1:]))
+    return rows
+
+
 def test_compare_names_the_cells_that_ended_differently(grid, tmp_path):
     other = _copy_with(
         grid,
@@ -390,8 +402,10 @@ def test_compare_names_the_cells_that_ended_differently(grid, tmp_path):
     _run(other, "run3", seed=1)
     result = _compare(grid, other)
     assert result.exit_code == 1, result.output
-    row = next(line for line in result.output.splitlines() if "run2" in line)
-    assert "0.500 / 1.000" in row and "- / 64" in row and "run1" not in result.output
+    assert _differing(result.output) == [
+        ("run2", "first_solved_step", "-", "64"),
+        ("run2", "sr_con", "0.500", "1.000"),
+    ]
     text = " ".join(result.output.split())
     assert "2 cells in both: 1 ended the same, 1 differently" in text
     assert f"0 only in {grid}, 1 only in {other}" in text
@@ -400,7 +414,20 @@ def test_compare_names_the_cells_that_ended_differently(grid, tmp_path):
 def test_compare_shows_values_apart_beyond_the_digits_shown(grid, tmp_path):
     other = _copy_with(grid, tmp_path / "other", "run1", last={"sr_con": 0.5000001})
     result = _compare(grid, other)
-    assert result.exit_code == 1 and "0.5 / 0.5000001" in result.output
+    assert result.exit_code == 1
+    assert _differing(result.output) == [("run1", "sr_con", "0.5", "0.5000001")]
+
+
+def test_compare_shows_a_long_run_name_whole(grid, tmp_path):
+    # A grid cell's name (furniture, reward, algorithm, seed) is the only way to find
+    # the cell: the table must not cut it to fit (rich's default ellipsis did).
+    long = "chair_bernhard_0146__assemblerl-plus__maskable_ppo__s2"
+    _run(grid, long)
+    other = _copy_with(grid, tmp_path / "other", long, last={"sr_con": 1.0})
+    result = _compare(grid, other)
+    assert result.exit_code == 1
+    assert _differing(result.output) == [(long, "sr_con", "0.500", "1.000")]
+    assert max(len(line) for line in result.output.splitlines()[:-1]) <= 110
 
 
 @pytest.mark.parametrize(

@@ -291,10 +291,12 @@ def compare_command(
     except (AssemblerlError, ValueError) as exc:
         _fail(exc)
     if found.differ:
+        # One row per value that differs, so that a long run name (the cell's identity)
+        # is never cut short to fit a column per value; the run column folds, no other.
         table = Table(title=escape(f"cells that differ ({results} / {reference})"))
-        table.add_column("run")
-        for name in COMPARED:
-            table.add_column(name)
+        table.add_column("run", overflow="fold")
+        for header in ("value", "results", "reference"):
+            table.add_column(header, no_wrap=True)
 
         def shown(value: object) -> str:
             return (
@@ -302,14 +304,13 @@ def compare_command(
             )
 
         for name, mine, theirs in found.differ:
-            cells = []
-            for f in COMPARED:
+            differing = [f for f in COMPARED if getattr(mine, f) != getattr(theirs, f)]
+            for i, f in enumerate(differing):
                 u, v = getattr(mine, f), getattr(theirs, f)
                 x, y = shown(u), shown(v)
-                if x == y and u != v:  # apart beyond the digits shown
+                if x == y:  # apart beyond the digits shown
                     x, y = repr(u), repr(v)
-                cells.append(x if u == v else f"{x} / {y}")
-            table.add_row(name, *cells)
+                table.add_row(escape(name) if i == 0 else "", f, x, y)
         console.print(table)
     shared = len(found.same) + len(found.differ)
     console.print(
