@@ -282,7 +282,7 @@ def compare_command(
     """Which cells of two grids ended differently (steps run, first correct assembly,
     SR_con, SR_a), matched by run name; exit code 1 when any did. A grid folder's runs
     are read as `report` reads them, unfinished ones at their last evaluation."""
-    from assemblerl.report import COMPARED, compare_results, read_results
+    from assemblerl.report import COMPARED, compare_results, differing_values, read_results
 
     try:
         found = compare_results(
@@ -304,8 +304,7 @@ def compare_command(
             )
 
         for name, mine, theirs in found.differ:
-            differing = [f for f in COMPARED if getattr(mine, f) != getattr(theirs, f)]
-            for i, f in enumerate(differing):
+            for i, f in enumerate(differing_values(mine, theirs)):
                 u, v = getattr(mine, f), getattr(theirs, f)
                 x, y = shown(u), shown(v)
                 if x == y:  # apart beyond the digits shown

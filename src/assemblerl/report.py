@@ -396,6 +396,11 @@ def _by_run(records: list[RunRecord], source: object) -> dict[str, RunRecord]:
     return cells
 
 
+def differing_values(first: RunRecord, second: RunRecord) -> list[str]:
+    """The :data:`COMPARED` values in which two runs ended differently (exactly)."""
+    return [f for f in COMPARED if getattr(first, f) != getattr(second, f)]
+
+
 def compare_results(
     first: list[RunRecord], second: list[RunRecord], names: tuple[str, str] = ("first", "second")
 ) -> Comparison:
@@ -403,11 +408,7 @@ def compare_results(
     (:data:`COMPARED`, exactly: the same run on the same floats gives the same numbers)."""
     a, b = _by_run(first, names[0]), _by_run(second, names[1])
     shared = sorted(a.keys() & b.keys())
-    differ = [
-        (n, a[n], b[n])
-        for n in shared
-        if any(getattr(a[n], f) != getattr(b[n], f) for f in COMPARED)
-    ]
+    differ = [(n, a[n], b[n]) for n in shared if differing_values(a[n], b[n])]
     differing = {n for n, _, _ in differ}
     return Comparison(
         same=[n for n in shared if n not in differing],
