@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from dataclasses import fields
 
 import pytest
 import torch
@@ -12,7 +13,16 @@ from typer.testing import CliRunner
 
 from assemblerl.cli import app
 from assemblerl.evaluation import EvaluationError, evaluate_policy, summarize
-from assemblerl.report import REPORT_FILES, ReportError, _write_all, write_report
+from assemblerl.report import (
+    CSV_FIELDS,
+    REPORT_FILES,
+    ReportError,
+    RunRecord,
+    _write_all,
+    collect,
+    read_results_csv,
+    write_report,
+)
 from assemblerl.training import (
     CONFIG_FILE,
     METRIC_FIELDS,
@@ -361,6 +371,14 @@ def test_compare_a_grid_with_its_own_results_csv(grid):
     result = _compare(grid, grid / "results.csv")
     assert result.exit_code == 0, result.output
     assert "2 cells in both: 2 ended the same, 0 differently" in " ".join(result.output.split())
+
+
+def test_results_csv_has_a_column_per_record_field_and_reads_back_the_records(grid):
+    """The CSV's columns are RunRecord's fields in order, and reading the CSV gives the
+    records it was written from (compare reads references this way)."""
+    assert _report(grid).exit_code == 0
+    assert CSV_FIELDS == tuple(f.name for f in fields(RunRecord))
+    assert read_results_csv(grid / "results.csv") == collect(grid)
 
 
 def _copy_with(grid, folder, run, last=None, **summary_changes):

@@ -271,19 +271,22 @@ def _table1(records) -> str:
     return out.getvalue()
 
 
-CSV_FIELDS = (
-    "furniture",
-    "reward",
-    "seed",
-    "n_parts",
-    "sr_con",
-    "sr_a",
-    "timesteps",
-    "wall_time",
-    "first_solved_step",
-    "first_solved_seconds",
-    "run_dir",
-)
+# A results.csv column per RunRecord field, each with the kind of value it must hold when
+# read back; CSV_FIELDS is this dict's keys, so the two cannot drift apart.
+_CSV_KINDS = {
+    "furniture": "name",
+    "reward": "name",
+    "seed": "int",
+    "n_parts": "parts",
+    "sr_con": "rate",
+    "sr_a": "rate",
+    "timesteps": "count",
+    "wall_time": "seconds",
+    "first_solved_step": "count",
+    "first_solved_seconds": "seconds",
+    "run_dir": "name",
+}
+CSV_FIELDS = tuple(_CSV_KINDS)
 
 
 def _csv_text(records: list[RunRecord]) -> str:
@@ -299,19 +302,6 @@ def write_csv(records: list[RunRecord], path: Path) -> None:
     atomic_write_text(path, _csv_text(records))
 
 
-_CSV_KINDS = {
-    "furniture": "name",
-    "reward": "name",
-    "seed": "int",
-    "n_parts": "parts",
-    "sr_con": "rate",
-    "sr_a": "rate",
-    "timesteps": "count",
-    "wall_time": "seconds",
-    "first_solved_step": "count",
-    "first_solved_seconds": "seconds",
-    "run_dir": "name",
-}
 _CSV_OPTIONAL = ("first_solved_step", "first_solved_seconds")
 
 
