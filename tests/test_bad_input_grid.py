@@ -25,6 +25,7 @@ from assemblerl.report import (
 )
 from assemblerl.training import (
     CONFIG_FILE,
+    FINAL_MODEL,
     METRIC_FIELDS,
     METRICS_FILE,
     SUMMARY_FILE,
@@ -39,9 +40,10 @@ runner = CliRunner()
 FURNITURE = "proc_stool_s1"
 
 
-def _run(grid, name="run1", reward="assemblerl", seed=0):
-    """A run directory as training leaves it, minus the models (the report reads only
-    config, summary and metrics)."""
+def _run(grid, name="run1", reward="assemblerl", seed=0, finished=True):
+    """A run directory as training leaves it, but with an empty final model (the report
+    reads only config, summary and metrics, and whether the final model is there: a
+    run writes it last)."""
     run = grid / name
     run.mkdir(parents=True)
     TrainConfig(furniture=FURNITURE, reward=reward, seed=seed, steps=64).save(run / CONFIG_FILE)
@@ -62,6 +64,8 @@ def _run(grid, name="run1", reward="assemblerl", seed=0):
         ",".join(str(step if k == "timesteps" else 0.5) for k in METRIC_FIELDS) for step in (32, 64)
     ]
     (run / METRICS_FILE).write_text("\n".join(rows) + "\n")
+    if finished:
+        (run / FINAL_MODEL).write_bytes(b"")
     return run
 
 
@@ -446,6 +450,67 @@ def test_compare_shows_a_long_run_name_whole(grid, tmp_path):
     assert result.exit_code == 1
     assert _differing(result.output) == [(long, "sr_con", "0.500", "1.000")]
     assert max(len(line) for line in result.output.splitlines()[:-1]) <= 110
+
+
+def test_compare_sets_aside_cells_not_finished_on_either_side(grid, tmp_path):
+    # A grid still running has cells at their last evaluation so far: they have not
+    # ended, so they are neither "the same" nor "differently" (and no exit code 1).
+    assert _report(grid).exit_code == 0
+    reference = grid / "results.csv"
+    running = _copy_with(grid, tmp_path / "running", "run2", last={"sr_con": 0.0}, timesteps=32)
+    (running / "run2" / FINAL_MODEL).unlink()
+    result = _compare(running, reference)
+    assert result.exit_code == 0, result.output
+    assert _differing(result.output) == []
+    text = " ".join(result.output.split())
+    assert "not finished: run2" in text
+    assert (
+        f"2 cells in both: 1 ended the same, 0 differently (n_parts, timesteps, "
+        f"first_solved_step, sr_con, sr_a); 1 not finished in {running}, not compared; "
+        f"0 only in {running}, 0 only in {reference}"
+    ) in text
+    # the other way round, through the unfinished grid's own results.csv
+    assert _report(running).exit_code == 0
+    result = _compare(grid, running / "results.csv")
+    assert result.exit_code == 0, result.output
+    assert f"1 not finished in {running / 'results.csv'}, not compared" in " ".join(
+        result.output.split()
+    )
+    # a finished cell that differs still does, beside an unfinished one
+    path = running / "run1" / SUMMARY_FILE
+    path.write_text(path.read_text().replace('"sr_con": 0.5', '"sr_con": 1.0'))
+    result = _compare(running, grid)
+    assert result.exit_code == 1, result.output
+    assert _differing(result.output) == [("run1", "sr_con", "1.000", "0.500")]
+    assert "2 cells in both: 0 ended the same, 1 differently" in " ".join(result.output.split())
+
+
+def test_results_csv_keeps_whether_a_run_finished_and_reads_older_files(grid, tmp_path):
+    _run(grid, "run3", seed=1, finished=False)
+    assert _report(grid).exit_code == 0
+    text = (grid / "results.csv").read_text()
+    assert [r.finished for r in read_results_csv(grid / "results.csv")] == [True, True, False]
+    # results.csv files kept before the column existed (docs/) were of finished grids
+    older = tmp_path / "older.csv"
+    lines = [line.rsplit(",", 1)[0] for line in text.splitlines()]
+    assert lines[0].endswith(",run_dir")
+    older.write_text("\n".join(lines) + "\n")
+    assert [r.finished for r in read_results_csv(older)] == [True, True, True]
+    bad = tmp_path / "bad.csv"
+    bad.write_text(text.replace(",no\n", ",maybe\n"))
+    with pytest.raises(ReportError, match=r"line 4: 'finished' must be yes or no, got 'maybe'"):
+        read_results_csv(bad)
+
+
+def test_report_names_the_runs_not_finished(grid):
+    assert _report(grid).exit_code == 0
+    assert "not finished" not in (grid / "report.md").read_text()
+    _run(grid, "run3", seed=1, finished=False)
+    assert _report(grid).exit_code == 0
+    assert (
+        "1 of the runs had not finished (no `final_model.zip`: still training, or stopped) "
+        "and count at their last evaluation: `run3`."
+    ) in (grid / "report.md").read_text()
 
 
 @pytest.mark.parametrize(

@@ -280,8 +280,9 @@ def compare_command(
     ],
 ) -> None:
     """Which cells of two grids ended differently (steps run, first correct assembly,
-    SR_con, SR_a), matched by run name; exit code 1 when any did. A grid folder's runs
-    are read as `report` reads them, unfinished ones at their last evaluation."""
+    SR_con, SR_a), matched by run name; exit code 1 when any did. A cell unfinished in
+    either (no final model yet: a grid still running) has not ended and is not compared;
+    the summary counts and names such cells."""
     from assemblerl.report import COMPARED, compare_results, differing_values, read_results
 
     try:
@@ -311,11 +312,21 @@ def compare_command(
                     x, y = repr(u), repr(v)
                 table.add_row(escape(name) if i == 0 else "", f, x, y)
         console.print(table)
-    shared = len(found.same) + len(found.differ)
+    shared = len(found.same) + len(found.differ) + len(found.unfinished)
+    not_ended = "".join(
+        f"; {len(names)} not finished in {source}, not compared"
+        for source, names in (
+            (results, found.unfinished_first),
+            (reference, found.unfinished_second),
+        )
+        if names
+    )
+    if found.unfinished:
+        console.print(escape(f"not finished: {', '.join(found.unfinished)}"), soft_wrap=True)
     console.print(
         escape(
             f"{shared} cells in both: {len(found.same)} ended the same, {len(found.differ)} "
-            f"differently ({', '.join(COMPARED)}); {len(found.only_first)} only in "
+            f"differently ({', '.join(COMPARED)}){not_ended}; {len(found.only_first)} only in "
             f"{results}, {len(found.only_second)} only in {reference}"
         ),
         soft_wrap=True,

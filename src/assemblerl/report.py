@@ -21,6 +21,7 @@ from assemblerl.provenance import cpu_label, short_commit
 from assemblerl.training import (
     CONFIG_FILE,
     ENVIRONMENT_FILE,
+    FINAL_MODEL,
     SUMMARY_FILE,
     RunDirectoryError,
     atomic_write_text,
@@ -75,6 +76,9 @@ class RunRecord:
     first_solved_step: int | None
     first_solved_seconds: float | None
     run_dir: Path
+    finished: bool = True
+    """The run wrote its ``final_model.zip`` (training writes it last); an unfinished
+    run (still training, or stopped) counts at its last evaluation."""
 
     @property
     def connections(self) -> float:
@@ -100,6 +104,7 @@ _KINDS = {
     "parts": "a whole number >= 2",
     "seconds": "a finite number >= 0",
     "rate": "a number in [0, 1]",
+    "flag": "yes or no",
 }
 
 
@@ -167,6 +172,7 @@ def _record(run: Path) -> RunRecord:
         first_solved_step=None if first_step is None else int(first_step),
         first_solved_seconds=None if first_seconds is None else float(first_seconds),
         run_dir=run,
+        finished=(run / FINAL_MODEL).is_file(),
     )
 
 
@@ -285,8 +291,12 @@ _CSV_KINDS = {
     "first_solved_step": "count",
     "first_solved_seconds": "seconds",
     "run_dir": "name",
+    "finished": "flag",
 }
 CSV_FIELDS = tuple(_CSV_KINDS)
+_CSV_ADDED = {"finished": True}
+"""Columns added after results.csv files were first kept (in ``docs/``), and what a
+file without the column means: those grids had finished."""
 
 
 def _csv_text(records: list[RunRecord]) -> str:
@@ -294,7 +304,9 @@ def _csv_text(records: list[RunRecord]) -> str:
     writer = csv.DictWriter(buffer, fieldnames=CSV_FIELDS)
     writer.writeheader()
     for r in records:
-        writer.writerow({f: getattr(r, f) for f in CSV_FIELDS})
+        row = {f: getattr(r, f) for f in CSV_FIELDS}
+        row["finished"] = "yes" if r.finished else "no"
+        writer.writerow(row)
     return buffer.getvalue()
 
 
@@ -325,16 +337,27 @@ def read_results_csv(path: str | Path) -> list[RunRecord]:
     except (OSError, UnicodeDecodeError) as exc:
         raise ReportError(f"{path}: cannot read the results ({exc})") from exc
     reader = csv.DictReader(io.StringIO(text))
-    missing = [f for f in CSV_FIELDS if f not in (reader.fieldnames or [])]
+    columns = reader.fieldnames or []
+    missing = [f for f in CSV_FIELDS if f not in columns and f not in _CSV_ADDED]
     if missing:
         raise ReportError(f"{path}: not a results.csv of `assemblerl report` (no {missing})")
     records = []
     for line, row in enumerate(reader, start=2):
         values: dict[str, Any] = {}
         for field_name, kind in _CSV_KINDS.items():
+            if field_name not in columns:
+                values[field_name] = _CSV_ADDED[field_name]
+                continue
             raw = (row.get(field_name) or "").strip()
             if raw == "" and field_name in _CSV_OPTIONAL:
                 values[field_name] = None
+                continue
+            if kind == "flag":
+                if raw not in ("yes", "no"):
+                    raise ReportError(
+                        f"{path}, line {line}: {field_name!r} must be {_KINDS[kind]}, got {raw!r}"
+                    )
+                values[field_name] = raw == "yes"
                 continue
             value = raw if kind == "name" else _number(raw)
             if not _valid(value, kind):
@@ -368,12 +391,21 @@ and load, so they are not)."""
 
 @dataclass(frozen=True)
 class Comparison:
-    """Cells of two grids matched by run name (furniture, reward, algorithm, seed)."""
+    """Cells of two grids matched by run name (furniture, reward, algorithm, seed).
+    A cell in both that is unfinished in either has not ended: it is neither the same nor
+    different, but in ``unfinished_first`` and/or ``unfinished_second``."""
 
     same: list[str]
     differ: list[tuple[str, RunRecord, RunRecord]]
     only_first: list[str]
     only_second: list[str]
+    unfinished_first: list[str]
+    unfinished_second: list[str]
+
+    @property
+    def unfinished(self) -> list[str]:
+        """The cells in both that are unfinished in either."""
+        return sorted(set(self.unfinished_first) | set(self.unfinished_second))
 
 
 def _by_run(records: list[RunRecord], source: object) -> dict[str, RunRecord]:
@@ -394,17 +426,21 @@ def differing_values(first: RunRecord, second: RunRecord) -> list[str]:
 def compare_results(
     first: list[RunRecord], second: list[RunRecord], names: tuple[str, str] = ("first", "second")
 ) -> Comparison:
-    """Match the cells of two grids by run name and compare how they ended
-    (:data:`COMPARED`, exactly: the same run on the same floats gives the same numbers)."""
+    """Match the cells of two grids by run name and compare how the finished ones ended
+    (:data:`COMPARED`, exactly: the same run on the same floats gives the same numbers);
+    a cell unfinished in either (a grid still running) is set aside as unfinished."""
     a, b = _by_run(first, names[0]), _by_run(second, names[1])
     shared = sorted(a.keys() & b.keys())
-    differ = [(n, a[n], b[n]) for n in shared if differing_values(a[n], b[n])]
+    ended = [n for n in shared if a[n].finished and b[n].finished]
+    differ = [(n, a[n], b[n]) for n in ended if differing_values(a[n], b[n])]
     differing = {n for n, _, _ in differ}
     return Comparison(
-        same=[n for n in shared if n not in differing],
+        same=[n for n in ended if n not in differing],
         differ=differ,
         only_first=sorted(a.keys() - b.keys()),
         only_second=sorted(b.keys() - a.keys()),
+        unfinished_first=[n for n in shared if not a[n].finished],
+        unfinished_second=[n for n in shared if not b[n].finished],
     )
 
 
@@ -591,12 +627,25 @@ def _environments(records: list[RunRecord]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _unfinished_note(records: list[RunRecord]) -> list[str]:
+    """A paragraph naming the unfinished runs, as a list of none or one."""
+    names = [r.run_dir.name for r in records if not r.finished]
+    if not names:
+        return []
+    listed = ", ".join(f"`{n}`" for n in names)
+    return [
+        f"{len(names)} of the runs had not finished (no `{FINAL_MODEL}`: still training, "
+        f"or stopped) and count at their last evaluation: {listed}.\n"
+    ]
+
+
 def _markdown(grid_dir: Path, records: list[RunRecord]) -> str:
     total_time = sum(r.wall_time for r in records)
     text = [
         f"# Results of `{grid_dir.name}`\n",
         f"{len(records)} runs, {total_time / 60:.1f} min of training wall-clock in total "
         f"(summed over runs), steps per run: {sorted({r.timesteps for r in records})}.\n",
+        *_unfinished_note(records),
         "SR_a counts correctly assembled furniture, SR_con correct connections, both from "
         "the final deterministic evaluation with the geometric ground truth, summed over "
         "the furniture of the grid; mean ± std over seeds. The paper's numbers are for its "
