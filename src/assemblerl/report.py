@@ -109,6 +109,8 @@ _KINDS = {
 
 
 def _valid(value: Any, kind: str) -> bool:
+    if kind == "flag":
+        return isinstance(value, bool)
     if kind == "name":
         return isinstance(value, str) and bool(value.strip())
     if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -294,6 +296,8 @@ _CSV_KINDS = {
     "finished": "flag",
 }
 CSV_FIELDS = tuple(_CSV_KINDS)
+_CSV_FLAGS = {"yes": True, "no": False}
+"""How a ``flag`` column is written and read."""
 _CSV_ADDED = {"finished": True}
 """Columns added after results.csv files were first kept (in ``docs/``), and what a
 file without the column means: those grids had finished."""
@@ -305,7 +309,9 @@ def _csv_text(records: list[RunRecord]) -> str:
     writer.writeheader()
     for r in records:
         row = {f: getattr(r, f) for f in CSV_FIELDS}
-        row["finished"] = "yes" if r.finished else "no"
+        for f in CSV_FIELDS:
+            if _CSV_KINDS[f] == "flag":
+                row[f] = "yes" if row[f] else "no"
         writer.writerow(row)
     return buffer.getvalue()
 
@@ -352,21 +358,19 @@ def read_results_csv(path: str | Path) -> list[RunRecord]:
             if raw == "" and field_name in _CSV_OPTIONAL:
                 values[field_name] = None
                 continue
-            if kind == "flag":
-                if raw not in ("yes", "no"):
-                    raise ReportError(
-                        f"{path}, line {line}: {field_name!r} must be {_KINDS[kind]}, got {raw!r}"
-                    )
-                values[field_name] = raw == "yes"
-                continue
-            value = raw if kind == "name" else _number(raw)
+            if kind == "name":
+                value: Any = raw
+            elif kind == "flag":
+                value = _CSV_FLAGS.get(raw, raw)
+            else:
+                value = _number(raw)
             if not _valid(value, kind):
                 raise ReportError(
                     f"{path}, line {line}: {field_name!r} must be {_KINDS[kind]}, got {raw!r}"
                 )
             if kind in ("int", "count", "parts"):
                 value = int(value)  # "4.0" is read as 4, as in a record
-            elif kind != "name":
+            elif kind in ("seconds", "rate"):
                 value = float(value)
             values[field_name] = value
         values["run_dir"] = Path(values["run_dir"])
