@@ -15,7 +15,7 @@ from gymnasium.utils.env_checker import check_env
 import assemblerl.env  # noqa: F401  (registers the ids)
 from assemblerl.env import AssemblyEnv
 from assemblerl.env.assembly_env import LIBRARY_ENV
-from assemblerl.errors import ArgumentError
+from assemblerl.errors import ArgumentError, VacuousThresholdWarning
 from assemblerl.features import parts as part_cache
 from assemblerl.features.encoders import make_encoder
 from assemblerl.furniture.export import export_mjcf
@@ -43,6 +43,15 @@ def test_derived_n_th_follows_d_th():
     env.reset(seed=0)
     rewards = [env.step(a)[1] for a in _correct_sequence(env)]
     assert rewards == [5.0] * 4
+
+
+def test_a_derived_n_th_that_can_reject_nothing_is_warned_about():
+    table = load_furniture("proc_table_s0")
+    with pytest.warns(VacuousThresholdWarning, match=r"proc_table_s0: at 1000 points .* \(1168\)"):
+        assert preset_for(table, n_points=1000).n_th == 1168  # >= 1000: never rejects
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", VacuousThresholdWarning)
+        assert preset_for(table, n_points=2000).n_th < 2000
 
 
 def test_overrides_apply_to_a_given_preset():

@@ -6,7 +6,7 @@ import json
 import os
 import signal
 import socket
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import pytest
 
@@ -180,6 +180,20 @@ def test_make_grid_rejects_bad_inputs(kwargs, message):
         (CELLS, BASE.with_overrides(["registration=bogus"]), {}, GridError, "registration"),
         ([Cell("proc_stool_s1", "bogus", 0)], BASE, {}, GridError, "unknown reward 'bogus'"),
         (CELLS + CELLS[:1], BASE, {}, GridError, "share the run directory"),
+        (  # a setting the first cell's reward takes and the second's does not
+            [Cell("proc_stool_s1", "assemblerl", 0), Cell("proc_stool_s1", "cd", 0)],
+            replace(BASE, env_kwargs={"reward_kwargs": {"n_th": 20}}),
+            {},
+            GridError,
+            r"reward 'cd' has no settings \['n_th'\]",
+        ),
+        (
+            CELLS,
+            replace(BASE, env_kwargs={"reward_kwargs": {"n_th": 2.5}}),
+            {},
+            GridError,
+            "setting 'n_th'",
+        ),
     ],
 )
 def test_run_grid_checks_its_inputs_before_writing(
@@ -392,6 +406,66 @@ def test_a_failing_grid_of_workers_starts_no_further_cell(tmp_path, failing_rewa
     with pytest.raises(GridCellFailed, match=r"failing / seed 0 failed: .*; 0 of 3 cells"):
         run_grid(cells, grid, BASE, workers=2)
     assert not list(grid.glob("*__assemblerl__*"))
+
+
+@pytest.mark.slow
+def test_a_failing_ray_cell_stops_the_grid_as_a_local_one_does(tmp_path, failing_reward):
+    """Ray's tasks: GridCellFailed naming the cell with the reward's own error (was Ray's
+    RayTaskError, and Ray's shutdown killed the cells beside it); the cell beside it
+    finishes, and no cell starts after the failure."""
+    cells = [CELLS[0], Cell("proc_stool_s1", failing_reward, 0), Cell("proc_stool_s1", "cd", 0)]
+    grid = tmp_path / "grid"
+    with pytest.raises(
+        GridCellFailed,
+        match=r"cell proc_stool_s1 / failing_rewards:failing / seed 0 failed: "
+        r"RuntimeError: this reward fails; 1 of 3 cells",
+    ) as info:
+        run_grid(cells, grid, BASE, backend="ray", workers=2)
+    assert info.value.cell == cells[1] and isinstance(info.value.__cause__, RuntimeError)
+    assert run_finished(next(grid.glob("*__assemblerl__*__s0")), BASE.steps)
+    assert not list(grid.glob("*__cd__*"))
+
+
+INTERRUPTING_REWARD = """
+import os
+import signal
+
+from assemblerl.reward import register_reward
+from assemblerl.reward.paper import AssembleRLReward
+
+
+@register_reward
+class Interrupting(AssembleRLReward):
+    name = "interrupting"
+
+    def attach(self, ctx):
+        # the grid's own process gets a Ctrl-C (as from the terminal), at the first step
+        if not os.environ.get("INTERRUPTED_ONCE"):
+            os.environ["INTERRUPTED_ONCE"] = "1"
+            os.kill(int(os.environ["GRID_PROCESS"]), signal.SIGINT)
+        return super().attach(ctx)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("python_sigint")
+def test_ctrl_c_stops_a_ray_grid_after_the_running_cells_step(tmp_path, importable, monkeypatch):
+    """Ray's workers do not get the terminal's Ctrl-C: the grid cancels its running
+    tasks, whose runs stop after their step (Ray calls their SIGINT handler), and
+    GridInterrupted says so; the same command then finishes the grid (was a bare
+    KeyboardInterrupt, and Ray's shutdown killed the running cells)."""
+    (tmp_path / "interrupting_rewards.py").write_text(INTERRUPTING_REWARD)
+    importable(tmp_path, modules=("interrupting_rewards",))
+    monkeypatch.setenv("GRID_PROCESS", str(os.getpid()))
+    cells = [Cell("proc_stool_s1", "interrupting_rewards:interrupting", 0)]
+    grid = tmp_path / "grid"
+    with pytest.raises(GridInterrupted, match="interrupted: 0 of 1 cells"):
+        run_grid(cells, grid, BASE, backend="ray", workers=1)
+    (run,) = grid.glob("*__s0")
+    assert not run_finished(run, BASE.steps)
+    monkeypatch.setenv("INTERRUPTED_ONCE", "1")
+    (result,) = run_grid(cells, grid, BASE, backend="ray", workers=1)
+    assert not result.skipped and run_finished(run, BASE.steps)
 
 
 @pytest.mark.usefixtures("python_sigint")

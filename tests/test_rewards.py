@@ -42,6 +42,32 @@ def test_registry_lists_every_variant_and_rejects_unknown():
         make_reward("assemblerl", tolerance=0.1)
 
 
+@pytest.mark.parametrize(
+    ("name", "settings", "message"),
+    [
+        ("assemblerl-plus", {"tolerance": -1.0}, "tolerance=-1.0 out of range"),
+        ("assemblerl-plus", {"far": 0.0}, "far=0.0 out of range"),
+        ("assemblerl-plus", {"min_gain": 5.0}, "min_gain=5.0 out of range"),
+        ("assemblerl-plus", {"max_far_earlier": -0.1}, "max_far_earlier=-0.1 out of range"),
+        ("cd", {"scale": -100.0}, "scale must be > 0"),
+        ("delta-cd", {"scale": 0.0}, "scale must be > 0"),
+        ("assemblerl", {"n_th": -1}, "n_th must be >= 0"),
+    ],
+)
+def test_settings_out_of_range_are_refused(name, settings, message):
+    # a check that passes every step (or none), or a reward that grows with the distance
+    with pytest.raises(ValueError, match=message):
+        make_reward(name, **settings)
+
+
+def test_sparse_ends_on_an_incompleteness_that_did_not_decrease():
+    reward = make_reward("sparse", n_th=10)
+    s0 = score(0.05)
+    reward.reset(s0)
+    same = reward.step(attach(s0, score(0.05)))  # as Alg. 1: not decreased, not "increased"
+    assert same.reward == -5.0 and same.terminated
+
+
 def test_only_the_rewards_that_read_clouds_have_them_kept():
     # the scorer keeps 18 bytes a point per cached score for these alone
     builtin = {n: cls for n, cls in REWARDS.items() if cls.__module__.startswith("assemblerl.")}

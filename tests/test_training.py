@@ -8,6 +8,7 @@ import os
 import re
 import shutil
 import signal
+import threading
 from importlib import metadata
 from pathlib import Path
 
@@ -16,7 +17,7 @@ import pytest
 import torch
 
 from assemblerl.env import AssemblyEnv
-from assemblerl.errors import ArgumentError, UnknownFurnitureError
+from assemblerl.errors import ArgumentError, NoUpdateWarning, UnknownFurnitureError
 from assemblerl.evaluation import evaluate_policy, run_episode
 from assemblerl.oracle import correct_sequences
 from assemblerl.provenance import float_fingerprint
@@ -36,6 +37,7 @@ from assemblerl.training import (
     read_metrics,
     resume,
     train,
+    with_library,
 )
 
 TINY = dict(
@@ -407,6 +409,9 @@ def test_bad_metrics_and_checkpoint_state_name_their_file(tmp_path):
         ({"preset": 1}, r"\['preset'\] take Python objects"),
         ({"scatter_config": {}}, r"\['scatter_config'\] take Python objects"),
         ({"colour": 1}, r"unknown AssemblyEnv arguments \['colour'\]"),
+        # config.json could not hold them (the run directory was made, then left empty)
+        ({"sites_per_part": np.int64(6)}, r"env_kwargs\['sites_per_part'\]: .* not a JSON"),
+        ({"reward_kwargs": {"n_th": (3,)}}, r"env_kwargs\['reward_kwargs'\]: .* not a JSON"),
     ],
 )
 def test_env_kwargs_cannot_replace_config_fields(env_kwargs, message):
@@ -430,6 +435,56 @@ def test_bad_env_values_write_nothing(tmp_path):
         with pytest.raises(ArgumentError):
             train(TrainConfig(**TINY, env_kwargs=env_kwargs), out=tmp_path, progress_bar=False)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_cache_hit_rate_is_the_training_envs_and_no_writer_is_left_open(tmp_path, monkeypatch):
+    """metrics.csv's cache_hit_rate was the evaluation env's (whose deterministic
+    episodes repeat their states), and SB3's TensorBoard writer thread stayed open after
+    every run (one more per grid cell run in-process)."""
+    made: list[AssemblyEnv] = []
+    init = AssemblyEnv.__init__
+
+    def recording_init(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        made.append(self)
+
+    monkeypatch.setattr(AssemblyEnv, "__init__", recording_init)
+    threads = set(threading.enumerate())
+    config = TrainConfig(steps=64, masked=True, **{**TINY, "eval_episodes": 2})
+    run = train(config, out=tmp_path, progress_bar=False)
+    assert not [t for t in set(threading.enumerate()) - threads if t.is_alive()]
+    evaluation, training = made  # train() builds the evaluation env first
+    rate = training.cache_stats()["hit_rate"]  # the run ends at its last evaluation
+    assert read_metrics(run)[-1]["cache_hit_rate"] == pytest.approx(rate, abs=1e-5)  # as written
+    assert rate != evaluation.cache_stats()["hit_rate"]
+
+
+@pytest.mark.slow
+def test_the_library_variable_is_saved_as_the_runs_library(tmp_path, monkeypatch):
+    """A config without a library saved None, so a resume (or a Ray worker) read
+    whatever ASSEMBLERL_LIBRARY said there, silently another folder or none."""
+    library = tmp_path / "lib"  # empty: the procedural name still comes from the generator
+    library.mkdir()
+    monkeypatch.setenv("ASSEMBLERL_LIBRARY", str(library))
+    config = TrainConfig(steps=64, **TINY)
+    assert with_library(config).library == str(library) and config.library is None
+    run = train(config, out=tmp_path / "runs", progress_bar=False)
+    assert TrainConfig.load(run / "config.json").library == str(library)
+    monkeypatch.delenv("ASSEMBLERL_LIBRARY")
+    assert with_library(config) is config
+    with pytest.raises(RunDirectoryError, match=r"differs in \['library'\]"):
+        train(config, out=tmp_path / "runs", progress_bar=False)
+    monkeypatch.setenv("ASSEMBLERL_LIBRARY", str(library))
+    before = (run / FINAL_MODEL).stat().st_mtime_ns
+    assert train(config, out=tmp_path / "runs", progress_bar=False) == run  # finished
+    assert (run / FINAL_MODEL).stat().st_mtime_ns == before
+
+
+def test_a_run_within_one_rollout_warns_that_it_makes_no_update(tmp_path):
+    with pytest.warns(NoUpdateWarning, match=r"steps=32 fit in one rollout .* = 32\)"):
+        run = train(TrainConfig(steps=32, **TINY), out=tmp_path, progress_bar=False)
+    assert [r["timesteps"] for r in read_metrics(run)] == [32]
 
 
 def test_a_metrics_file_without_its_header_is_refused(tmp_path):

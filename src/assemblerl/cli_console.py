@@ -10,7 +10,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from assemblerl.errors import FurnitureScaleWarning
+from assemblerl.errors import AssemblerlWarning
 
 console = Console(width=110)
 
@@ -53,7 +53,7 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
     """assemblerl's warnings about the user's input as one ``warning: <message>`` line
     (Python's format adds the package's source line, which is not the user's); others
     as Python shows them."""
-    if issubclass(category, FurnitureScaleWarning):
+    if issubclass(category, AssemblerlWarning):
         console.print(f"[yellow]warning:[/yellow] {escape(str(message))}", soft_wrap=True)
     else:
         _PYTHON_SHOWWARNING(message, category, filename, lineno, file, line)

@@ -7,10 +7,29 @@ class AssemblerlError(Exception):
     """Base class of all errors raised by assemblerl."""
 
 
-class FurnitureScaleWarning(UserWarning):
+class AssemblerlWarning(UserWarning):
+    """Base class of assemblerl's warnings about the user's input (the CLI shows them as
+    one ``warning:`` line)."""
+
+
+class FurnitureScaleWarning(AssemblerlWarning):
     """A loaded furniture whose size is implausible in metres (the unit every distance
     of the rewards, such as ``d_th`` = 1.5 cm, is given in): most likely meshes and poses
     in millimetres or centimetres. Names the file and the size."""
+
+
+class NoUpdateWarning(AssemblerlWarning):
+    """A training run whose steps fit in one rollout (``steps <= n_steps * n_envs``):
+    PPO updates the policy after each full rollout and a run ends at its last step,
+    before the update of the rollout it is in, so the run makes no update and its final
+    model is the initial policy."""
+
+
+class VacuousThresholdWarning(AssemblerlWarning):
+    """A derived ``n_th`` (incorrectness threshold) of at least the cloud's point count:
+    at that density and ``d_th`` even a perfect assembly has so many points beyond
+    ``d_th`` that the incorrectness check can reject no step. Names the furniture and
+    the settings."""
 
 
 class FurnitureFormatError(AssemblerlError, ValueError):

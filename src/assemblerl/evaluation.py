@@ -54,8 +54,9 @@ def run_episode(
     seed: int | None = None,
 ) -> EpisodeResult:
     """Play one episode of ``env`` with ``policy`` (an SB3 model, masked or not, or a
-    function ``(env, obs) -> action``). The env keeps its initial poses unless ``seed``
-    redraws them."""
+    function ``(env, obs) -> action``). ``seed`` reseeds the env (``reset(seed=...)``):
+    it redraws the initial poses only of an env without ``pose_seed`` (every env of a
+    training run has one, so there it changes nothing) or with ``scatter="episode"``."""
     obs, _ = env.reset(seed=seed)
     masked = _is_masked(policy)
     actions, rewards, infos = [], [], []

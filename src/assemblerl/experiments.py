@@ -44,6 +44,7 @@ from assemblerl.training import (
     read_json,
     run_finished,
     train,
+    with_library,
 )
 
 TABLE_REWARDS: dict[int, tuple[str, ...]] = {
@@ -270,8 +271,9 @@ def check_furniture(name: str, library: str | os.PathLike[str] | None) -> None:
 
 def check_cells(cells: Sequence[Cell], grid_dir: str | os.PathLike[str], base: TrainConfig) -> None:
     """:class:`GridError` (or :class:`UnknownFurnitureError`) for a grid that cannot run:
-    no cells, an unknown furniture (or one that needs a library), reward, registration,
-    encoder or scatter, two cells sharing a run directory, or a grid directory (or run
+    no cells, an unknown furniture (or one that needs a library), reward (or a setting in
+    ``reward_kwargs`` it does not take or a bad value), registration, encoder or scatter,
+    two cells sharing a run directory, or a grid directory (or run
     directory) that is in the way."""
     if not cells:
         raise GridError("the grid has no cells")
@@ -284,7 +286,13 @@ def check_cells(cells: Sequence[Cell], grid_dir: str | os.PathLike[str], base: T
         config = cell.config(base)
         args = config.env_arguments()
         try:
-            check_names(args["reward"], args["registration"], args["encoder"], args["scatter"])
+            check_names(
+                args["reward"],
+                args["registration"],
+                args["encoder"],
+                args["scatter"],
+                args.get("reward_kwargs") or {},
+            )
         except ArgumentError as exc:
             raise GridError(str(exc)) from exc
         library = resolve_library(args["library"])
@@ -360,6 +368,7 @@ def run_grid(
     check_run_options(backend, workers, address)
     cells = list(cells)
     grid_dir = Path(grid_dir)
+    base = with_library(base)  # grid.json and every cell name the folder of the variable
     check_cells(cells, grid_dir, base)
     record = grid_record(grid_dir / GRID_FILE, base, cells)
     base_dict = asdict(base)
@@ -369,7 +378,27 @@ def run_grid(
         with _ray_session(address, workers) as ray:
             _write_record(grid_dir, record)
             task = ray_task(ray, run_cell)
-            return ray.get([task.remote(c, str(grid_dir), base_dict) for c in cells])
+            refs: dict[Future, Any] = {}
+
+            def submit_ray(i: int) -> Future:
+                ref = task.remote(cells[i], str(grid_dir), base_dict)
+                future = _unwrapped(ray, ref.future())
+                refs[future] = ref
+                return future
+
+            def cancel(running: set[Future]) -> None:
+                # Ray's workers are not in the terminal's process group, so they do not
+                # get the Ctrl-C; Ray's cancel calls the task's SIGINT handler (checked
+                # with ray 2.61), so the run stops after its step, as a local one does
+                for future in running:
+                    ray.cancel(refs[future])
+
+            n = (
+                workers
+                if workers is not None
+                else max(1, int(ray.cluster_resources().get("CPU", 1)))
+            )
+            return _run_cells(cells, grid_dir, base, n, submit_ray, cancel)
     _write_record(grid_dir, record)
     n = workers if workers is not None else (os.cpu_count() or 1)
     if n == 1:
@@ -382,44 +411,88 @@ def run_grid(
             except Exception as exc:
                 raise GridCellFailed(grid_dir, c, exc, len(results), len(cells)) from exc
         return results
+    with one_thread_per_worker(), cell_pool(n) as pool:
+
+        def submit_local(i: int) -> Future:
+            return pool.submit(run_cell, cells[i], str(grid_dir), base_dict)
+
+        # the workers got the Ctrl-C too (deferred, cell_pool): their runs stop after
+        # the current step
+        return _run_cells(cells, grid_dir, base, n, submit_local, lambda running: None)
+
+
+def _run_cells(
+    cells: Sequence[Cell],
+    grid_dir: Path,
+    base: TrainConfig,
+    n: int,
+    submit: Callable[[int], Future],
+    interrupt: Callable[[set[Future]], None],
+) -> list[CellResult]:
+    """Run the unfinished ``cells``, at most ``n`` at a time (``submit(i)`` starts cell
+    ``i``). A failure starts no further cell and lets the running ones finish (their
+    work is kept), then :class:`GridCellFailed` names the first failed cell in the
+    grid's order; a Ctrl-C calls ``interrupt`` with the running cells, waits for them
+    and raises :class:`GridInterrupted`. Finished cells are read here, not run."""
     finished = {i: _finished_cell(c, grid_dir, base) for i, c in enumerate(cells)}
     todo = [i for i, result in finished.items() if result is None]
     if not todo:  # a rerun of a finished grid: no worker process to start per cell
         return [finished[i] for i in range(len(cells))]  # type: ignore[misc]
     futures: list[Future | None] = [None] * len(cells)
     queue = iter(todo)
+
+    def start(i: int) -> Future:
+        futures[i] = submit(i)
+        return futures[i]
+
+    running: set[Future] = set()
     failed = False
-    with one_thread_per_worker(), cell_pool(n) as pool:
-
-        def submit(i: int) -> Future:
-            futures[i] = pool.submit(run_cell, cells[i], str(grid_dir), base_dict)
-            return futures[i]
-
-        try:
-            # at most n cells handed to the pool at a time (it would queue one more than
-            # it has workers, past the reach of cancel): a Ctrl-C or a failure lets the
-            # running cells end and starts no other
-            running = {submit(i) for i in _take(queue, n)}
-            while running:
-                done, running = wait(running, return_when=FIRST_COMPLETED)
-                first = _first_failure(futures)
-                if first is not None:
-                    if isinstance(first[1], TrainingInterrupted):
-                        raise first[1]
-                    failed = True
-                    break
-                running |= {submit(i) for i in _take(queue, len(done))}
-        except (KeyboardInterrupt, TrainingInterrupted):
-            # the workers got the Ctrl-C too (deferred, cell_pool): their runs stop after
-            # the current step
-            pool.shutdown(wait=True)
-            raise GridInterrupted(grid_dir, _finished(futures, finished), len(cells)) from None
-        pool.shutdown(wait=True)  # a failure: the running cells finish (their work is kept)
+    try:
+        # at most n cells handed over at a time (a pool would queue one more than it has
+        # workers, past the reach of cancel; Ray would start every cell it has CPUs for):
+        # a Ctrl-C or a failure lets the running cells end and starts no other
+        running = {start(i) for i in _take(queue, n)}
+        while running:
+            done, running = wait(running, return_when=FIRST_COMPLETED)
+            first = _first_failure(futures)
+            if first is not None:
+                if isinstance(first[1], TrainingInterrupted):
+                    raise first[1]
+                failed = True
+                break
+            running |= {start(i) for i in _take(queue, len(done))}
+    except (KeyboardInterrupt, TrainingInterrupted):
+        interrupt(running)
+        wait(running)
+        raise GridInterrupted(grid_dir, _finished(futures, finished), len(cells)) from None
+    wait(running)  # a failure: the running cells finish (their work is kept)
     if not failed:
         return [f.result() if f is not None else finished[i] for i, f in enumerate(futures)]
     # the first failure in cell order, among the cells that ran beside it too
     i, exc = _first_failure(futures)  # type: ignore[misc]
     raise GridCellFailed(grid_dir, cells[i], exc, _finished(futures, finished), len(cells)) from exc
+
+
+def _unwrapped(ray: Any, future: Future) -> Future:
+    """``future`` of a Ray task with the task's own error in place of Ray's wrapper
+    (``RayTaskError``, whose text is the worker's whole traceback), as the local
+    backend's futures have it."""
+    out: Future = Future()
+
+    def copy(f: Future) -> None:
+        if f.cancelled():
+            out.cancel()
+            return
+        exc = f.exception()
+        if exc is None:
+            out.set_result(f.result())
+        elif isinstance(exc, ray.exceptions.RayTaskError) and exc.cause is not None:
+            out.set_exception(exc.cause)
+        else:
+            out.set_exception(exc)
+
+    future.add_done_callback(copy)
+    return out
 
 
 def _take(queue: Iterator[int], k: int) -> list[int]:

@@ -11,18 +11,21 @@ steps of 1000 and within the paper's 5000..10000; ``n_th`` twice the sampling no
 (points of one sample of the assembled furniture farther than ``d_th`` from another
 sample: what a perfect assembly already scores), at least 10; ``d_th`` = 1.5 cm; and
 ``max(10, 2 (N - 1))`` steps, so that furniture with more parts than the paper's still
-leave room for a few wasted steps.
+leave room for a few wasted steps. At a density too low for ``d_th`` (e.g. 1000 points of
+a table at 1.5 cm) that ``n_th`` reaches the number of points, so the incorrectness
+check can reject nothing: :class:`~assemblerl.errors.VacuousThresholdWarning`.
 """
 
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from assemblerl.errors import ArgumentError
+from assemblerl.errors import ArgumentError, VacuousThresholdWarning
 from assemblerl.furniture.model import Furniture
 from assemblerl.geometry.measures import build_tree, incorrectness
 from assemblerl.geometry.sampling import PartSampler
@@ -150,9 +153,19 @@ def derived_preset(
         n_points = int(np.clip(round(area / SPACING**2, -3), 5000, 10000))
     d_th = Preset.d_th if d_th is None else d_th
     noise = sampling_noise(furniture, n_points, d_th)
+    n_th = max(10, 2 * noise)
+    if n_th >= n_points:
+        warnings.warn(
+            f"{furniture.name}: at {n_points} points and d_th {d_th} m a perfect assembly "
+            f"already has {noise} points beyond d_th, so the derived n_th ({n_th}) is at "
+            "least the number of points and the incorrectness check rejects no step; use "
+            "more points or a larger d_th",
+            VacuousThresholdWarning,
+            stacklevel=2,
+        )
     return Preset(
         seed_part=None,
-        n_th=max(10, 2 * noise),
+        n_th=n_th,
         n_points=n_points,
         d_th=d_th,
         max_steps=max(10, 2 * (furniture.n_parts - 1)),

@@ -55,8 +55,8 @@ from stable_baselines3.common.utils import configure_logger
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 from assemblerl import rollout_state
-from assemblerl.env.assembly_env import AssemblyEnv
-from assemblerl.errors import AssemblerlError, seed_problem
+from assemblerl.env.assembly_env import AssemblyEnv, resolve_library
+from assemblerl.errors import AssemblerlError, NoUpdateWarning, seed_problem
 from assemblerl.evaluation import EpisodeResult, run_episode
 from assemblerl.files import atomic_path, check_output_folder, hard_link
 from assemblerl.furniture.procedural import DEFAULT_FURNITURE
@@ -160,7 +160,9 @@ class TrainConfig:
     reward: str = "assemblerl"
     """Reward name, or ``MODULE:NAME`` of one's own (see :mod:`assemblerl.plugins`)."""
     library: str | None = None
-    """Folder of IKEA XMLs; None: the ``ASSEMBLERL_LIBRARY`` variable, else procedural."""
+    """Folder of IKEA XMLs; None: the ``ASSEMBLERL_LIBRARY`` variable, else procedural
+    (:func:`train` and :func:`~assemblerl.experiments.run_grid` put the variable's folder
+    in the config they save: see :func:`with_library`)."""
     steps: int = 4000
     """Environment steps to train for (over all vectorised envs)."""
     seed: int = 0
@@ -269,6 +271,19 @@ class TrainConfig:
                 f"env_kwargs: {objects} take Python objects, not JSON values; set "
                 + "; ".join(_NOT_JSON[k] for k in objects)
             )
+        for key, value in self.env_kwargs.items():
+            # config.json must give this config back (a resume compares the two): not
+            # numpy numbers (json cannot write them), tuples (read back as lists), NaN
+            try:
+                same = json.loads(json.dumps(value, allow_nan=False)) == value
+            except (TypeError, ValueError):
+                same = False
+            if not same:
+                raise TrainConfigError(
+                    f"env_kwargs[{key!r}]: {value!r} is not a JSON value (config.json "
+                    "holds the config: numbers, strings, booleans, None, lists and dicts "
+                    "with string keys)"
+                )
 
     @property
     def algorithm(self) -> str:
@@ -556,7 +571,8 @@ class EvaluationCallback(BaseCallback):
             self._next_eval += self.config.eval_every
             keep_going = self.evaluate()
         # the run ends at its last step, before PPO's update on this rollout: SB3's learn()
-        # would end with one that no evaluation sees, and run on to the rollout's end
+        # would end with one that no evaluation sees, and run on to the rollout's end. So
+        # a run makes ceil(steps / (n_steps * n_envs)) - 1 updates (train() warns at 0)
         return keep_going and steps < self.config.steps
 
     def _on_rollout_start(self) -> None:
@@ -571,7 +587,7 @@ class EvaluationCallback(BaseCallback):
             run_episode(self.model, self.eval_env, deterministic=True)
             for _ in range(self.config.eval_episodes)
         ]
-        row = _row(results, self.num_timesteps, self.elapsed(), self.eval_env)
+        row = _row(results, self.num_timesteps, self.elapsed(), self.training_hit_rate())
         self.rows.append(row)
         _write_metrics(self.run_dir, self.rows)
         for key in ("episode_reward", "sr_con", "sr_a"):
@@ -587,6 +603,14 @@ class EvaluationCallback(BaseCallback):
             self.state["first_solved_seconds"] = row["wall_time"]
         self.write_summary(row)
         return not (self.config.stop_when_solved and row["sr_a"] >= 1.0)
+
+    def training_hit_rate(self) -> float:
+        """The score cache's hit rate over the training envs' steps so far in this
+        process (not the evaluation env's: its deterministic episodes repeat states)."""
+        stats = self.training_env.env_method("cache_stats")
+        hits = sum(s["hits"] for s in stats)
+        total = hits + sum(s["misses"] for s in stats)
+        return hits / total if total else 0.0
 
     def checkpoint(self) -> None:
         folder = self.run_dir / CHECKPOINTS
@@ -632,7 +656,7 @@ def record_environment(run_dir: Path) -> None:
     atomic_write_text(path, json.dumps(records, indent=2) + "\n")
 
 
-def _row(results: list[EpisodeResult], steps: int, seconds: float, env: AssemblyEnv) -> dict:
+def _row(results: list[EpisodeResult], steps: int, seconds: float, hit_rate: float) -> dict:
     return {
         "timesteps": steps,
         "wall_time": seconds,
@@ -641,7 +665,7 @@ def _row(results: list[EpisodeResult], steps: int, seconds: float, env: Assembly
         "sr_con": float(np.mean([r.sr_con for r in results])),
         "sr_a": float(np.mean([r.sr_a for r in results])),
         "label_sr_con": float(np.mean([r.label_sr_con for r in results])),
-        "cache_hit_rate": env.cache_stats()["hit_rate"],
+        "cache_hit_rate": hit_rate,
     }
 
 
@@ -682,6 +706,15 @@ def run_finished(run_dir: Path, steps: int) -> bool:
     return (counted and done >= steps) or data.get("first_solved_step") is not None
 
 
+def with_library(config: TrainConfig) -> TrainConfig:
+    """``config`` with the folder of the ``ASSEMBLERL_LIBRARY`` variable as its library
+    when it has none and the variable is set: the saved config then names the furniture
+    files trained on, so a resume, a repeated grid or a Ray worker elsewhere reads the
+    same folder (or is refused as another config), not what the variable says there."""
+    library = resolve_library(config.library)
+    return config if library == config.library else dataclasses.replace(config, library=library)
+
+
 def train(
     config: TrainConfig,
     out: str | os.PathLike[str] = "runs",
@@ -698,6 +731,7 @@ def train(
     another config, or a folder that is not a run directory, is a
     :class:`RunDirectoryError` (the run name leaves out most fields, so two configs can
     share a name: give them different ``out`` folders)."""
+    config = with_library(config)
     run_dir = Path(run_dir) if run_dir is not None else Path(out) / config.run_name()
     check_output_folder(run_dir)  # OutputPathError if it or a parent is a file
     if (run_dir / CONFIG_FILE).exists():
@@ -718,6 +752,16 @@ def train(
             "train into another folder"
         )
     eval_env = make_env_fn(config)()  # raises on any bad environment argument
+    rollout = config.n_steps * config.n_envs
+    if config.steps <= rollout:
+        warnings.warn(
+            f"steps={config.steps} fit in one rollout (n_steps * n_envs = {rollout}): PPO "
+            "updates the policy after a full rollout and the run ends at its last step, "
+            "before that update, so this run makes no update and its final model is the "
+            "initial policy; give more steps or a smaller n_steps",
+            NoUpdateWarning,
+            stacklevel=2,
+        )
     run_dir.mkdir(parents=True, exist_ok=True)
     config.save(run_dir / CONFIG_FILE)
     state = {"timesteps": 0, "wall_time": 0.0}
@@ -894,6 +938,7 @@ def _learn(
     threads = torch.get_num_threads()
     torch.set_num_threads(config.torch_threads)
     env = _vec_env(config)
+    model: BaseAlgorithm | None = None
     try:
         if checkpoint is None:
             model = make_model(config, env, run_dir)
@@ -948,6 +993,11 @@ def _learn(
             save_model(model, run_dir / FINAL_MODEL)
         callback.write_summary()
     finally:
+        # SB3 never closes its logger: a TensorBoard writer (and its thread) per run
+        # would stay open in this process, one more per cell of a grid run in-process
+        logger = getattr(model, "_logger", None)
+        if logger is not None:
+            logger.close()
         env.close()
         torch.set_num_threads(threads)
     return run_dir

@@ -49,7 +49,12 @@ class ScatterConfig:
     poses are ~8 degrees and ~20 cm off): a random rotation of at most
     ``seed_rotation_deg`` and a random offset of at most ``seed_offset`` metres. Every
     other part gets a uniformly random rotation and a position on a ring around the
-    furniture, ``spread`` times the furniture's size from its centre.
+    furniture (at a uniformly random angle), ``spread`` times the furniture's size from
+    its centre.
+
+    Only ``official`` registration sees the initial poses (it starts ICP from them):
+    ``robust`` and ``global`` scores, the ground truth and the observation do not depend
+    on them, so there ``scatter="episode"`` and ``"fixed"`` train alike.
     """
 
     seed_rotation_deg: float = 10.0
@@ -75,6 +80,8 @@ def scatter_poses(
     size = max(float(np.ptp(targets[:, :3, 3], axis=0).max()), 0.3)
     n = furniture.n_parts
     poses = np.empty((n, 4, 4))
+    # The offsets do not spread the parts evenly (a uniform angle plus a constant is as
+    # uniform): kept, since every pose drawn so far (official-mode results) came from it.
     angles = rng.uniform(0.0, 2.0 * np.pi, n) + np.arange(n) * 2.0 * np.pi / n
     for i in range(n):
         rot = Rotation.random(random_state=rng).as_matrix()
@@ -129,10 +136,23 @@ def check_scatter(scatter: str) -> None:
         raise ArgumentError(f"scatter must be 'fixed' or 'episode', got {scatter!r}")
 
 
-def check_names(reward: str, registration: str, encoder: str | PartEncoder, scatter: str) -> None:
-    """The :class:`ArgumentError` an env with these names would raise when built, without
-    building it (e.g. for a grid, before anything is written)."""
-    reward_class(reward)
+def check_names(
+    reward: str,
+    registration: str,
+    encoder: str | PartEncoder,
+    scatter: str,
+    reward_kwargs: dict[str, Any] | None = None,
+) -> None:
+    """The :class:`ArgumentError` an env with these names (and reward settings) would
+    raise when built, without building it (e.g. for a grid, before anything is written)."""
+    if reward_kwargs is None:
+        reward_class(reward)
+    elif not isinstance(reward_kwargs, dict):
+        raise ArgumentError(
+            f"reward_kwargs must be a dict of reward settings, got {reward_kwargs!r}"
+        )
+    else:  # builds the reward: its settings are checked (a preset's n_th is a valid one)
+        make_reward(reward, None, **reward_kwargs)
     check_registration(registration)
     if isinstance(encoder, str):
         encoder_factory(encoder)

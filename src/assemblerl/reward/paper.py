@@ -94,8 +94,8 @@ class IncompletenessReward(Reward):
 class SparseReward(EpisodicReward):
     """Ablation ``sparse``: both measures, reward at the episode's end only.
 
-    Every attaching step is judged as by Alg. 1 but rewarded 0; an incompleteness
-    increase still ends the episode (with ``wrong``). At the end (complete assembly or
+    Every attaching step is judged as by Alg. 1 but rewarded 0; an incompleteness that
+    did not decrease still ends the episode (with ``wrong``). At the end (complete assembly or
     step budget) the reward is ``correct`` when the assembly is complete and every step
     passed, else ``wrong``. Invalid actions are penalised as in Alg. 1.
     """
@@ -126,6 +126,10 @@ class ChamferConfig:
     scale: float = 100.0
     """Reward per metre of Chamfer distance (100: one point per centimetre)."""
     invalid: InvalidConfig = field(default_factory=InvalidConfig)
+
+    def __post_init__(self) -> None:
+        if not self.scale > 0:  # a negative scale rewards moving away from P^T
+            raise ArgumentError(f"scale must be > 0 (reward per metre), got {self.scale!r}")
 
 
 @register_reward

@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from assemblerl.errors import ArgumentError
 from assemblerl.geometry.kdtree import Tree
 from assemblerl.geometry.measures import build_tree
 from assemblerl.reward.base import (
@@ -97,6 +98,18 @@ class PlusConfig:
     correct: float = 5.0
     wrong: float = -5.0
     invalid: InvalidConfig = field(default_factory=InvalidConfig)
+
+    def __post_init__(self) -> None:
+        lengths = {n: getattr(self, n) for n in ("tolerance", "far", "cover")}
+        shares = {n: getattr(self, n) for n in ("max_far", "max_far_earlier", "min_gain")}
+        bad = [f"{n}={v!r}" for n, v in lengths.items() if not v > 0]
+        bad += [f"{n}={v!r}" for n, v in shares.items() if not 0 <= v <= 1]
+        if bad:  # else a check that passes every step, or none (e.g. min_gain=5)
+            raise ArgumentError(
+                "assemblerl-plus: " + ", ".join(bad) + " out of range (tolerance, far and "
+                "cover are lengths > 0, fractions of the diagonal; max_far, "
+                "max_far_earlier and min_gain shares in [0, 1])"
+            )
 
 
 @dataclass(frozen=True)

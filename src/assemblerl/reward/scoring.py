@@ -127,7 +127,9 @@ class ScorerConfig:
     because its poses must cover every place and turn the seed fits, not only the best
     one: Liden's side panel fits where the identical middle panel is, and its 10 best
     poses of the default search were all there, so the correct assembly was never
-    reached (whole assembly off)."""
+    reached (whole assembly off). Its ``frame_*`` settings apply to the seed's cloud
+    only: the target's dominant-plane frames are made once, with :attr:`search`'s, for
+    the voxel index both searches share."""
     anchor_shift: float = 0.05
     """``robust`` mode: anchors closer than this (fraction of the target's bounding-box
     diagonal) and ``anchor_degrees`` are one anchor (the better one is kept)."""
