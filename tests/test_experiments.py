@@ -6,11 +6,12 @@ import json
 import os
 import signal
 import socket
+import warnings
 from dataclasses import asdict, replace
 
 import pytest
 
-from assemblerl.errors import UnknownFurnitureError
+from assemblerl.errors import NoUpdateWarning, UnknownFurnitureError
 from assemblerl.experiments import (
     Cell,
     GridCellFailed,
@@ -406,6 +407,15 @@ def test_a_failing_grid_of_workers_starts_no_further_cell(tmp_path, failing_rewa
     with pytest.raises(GridCellFailed, match=r"failing / seed 0 failed: .*; 0 of 3 cells"):
         run_grid(cells, grid, BASE, workers=2)
     assert not list(grid.glob("*__assemblerl__*"))
+
+
+def test_a_grid_within_one_rollout_warns_once_not_per_cell(tmp_path):
+    cells = [Cell("proc_stool_s1", "assemblerl", s) for s in (0, 1)]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        run_grid(cells, tmp_path / "grid", replace(BASE, steps=32), workers=1)
+    (warning,) = [w for w in caught if issubclass(w.category, NoUpdateWarning)]
+    assert "so every cell makes no update" in str(warning.message)
 
 
 @pytest.mark.slow

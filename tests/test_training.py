@@ -482,7 +482,8 @@ def test_the_library_variable_is_saved_as_the_runs_library(tmp_path, monkeypatch
 
 
 def test_a_run_within_one_rollout_warns_that_it_makes_no_update(tmp_path):
-    with pytest.warns(NoUpdateWarning, match=r"steps=32 fit in one rollout .* = 32\)"):
+    message = r"steps=32 fit in one rollout .* = 32\): .* so this run makes no update"
+    with pytest.warns(NoUpdateWarning, match=message):
         run = train(TrainConfig(steps=32, **TINY), out=tmp_path, progress_bar=False)
     assert [r["timesteps"] for r in read_metrics(run)] == [32]
 

@@ -16,6 +16,7 @@ import json
 import numbers
 import os
 import socket
+import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import contextmanager
@@ -25,7 +26,12 @@ from pathlib import Path
 from typing import Any
 
 from assemblerl.env.assembly_env import LIBRARY_ENV, check_names, resolve_library
-from assemblerl.errors import ArgumentError, AssemblerlError, UnknownFurnitureError
+from assemblerl.errors import (
+    ArgumentError,
+    AssemblerlError,
+    NoUpdateWarning,
+    UnknownFurnitureError,
+)
 from assemblerl.files import folder_problem
 from assemblerl.furniture.library import furniture_path
 from assemblerl.furniture.procedural import default_library_names, is_procedural_name
@@ -44,6 +50,7 @@ from assemblerl.training import (
     read_json,
     run_finished,
     train,
+    warn_if_no_update,
     with_library,
 )
 
@@ -227,7 +234,9 @@ def run_cell(cell: Cell, grid_dir: str, base: dict[str, Any]) -> CellResult:
     if finished is not None:
         return finished
     run_dir = cell_dir(Path(grid_dir), cell, config)
-    train(cell.config(config), run_dir=run_dir, progress_bar=False)
+    with warnings.catch_warnings():  # run_grid warned once for the grid
+        warnings.simplefilter("ignore", NoUpdateWarning)
+        train(cell.config(config), run_dir=run_dir, progress_bar=False)
     return _cell_result(cell, run_dir, skipped=False)
 
 
@@ -370,6 +379,7 @@ def run_grid(
     grid_dir = Path(grid_dir)
     base = with_library(base)  # grid.json and every cell name the folder of the variable
     check_cells(cells, grid_dir, base)
+    warn_if_no_update(base, "every cell makes", stacklevel=2)  # once, not once per cell
     record = grid_record(grid_dir / GRID_FILE, base, cells)
     base_dict = asdict(base)
     if backend == "ray":

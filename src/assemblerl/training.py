@@ -706,6 +706,21 @@ def run_finished(run_dir: Path, steps: int) -> bool:
     return (counted and done >= steps) or data.get("first_solved_step") is not None
 
 
+def warn_if_no_update(config: TrainConfig, who: str, stacklevel: int = 2) -> None:
+    """:class:`NoUpdateWarning` when ``config``'s steps fit in one rollout (``who``:
+    ``"this run makes"`` or ``"every cell makes"``)."""
+    rollout = config.n_steps * config.n_envs
+    if config.steps <= rollout:
+        warnings.warn(
+            f"steps={config.steps} fit in one rollout (n_steps * n_envs = {rollout}): PPO "
+            "updates the policy after a full rollout and a run ends at its last step, "
+            f"before that update, so {who} no update and its final model is the initial "
+            "policy; give more steps or a smaller n_steps",
+            NoUpdateWarning,
+            stacklevel=stacklevel,
+        )
+
+
 def with_library(config: TrainConfig) -> TrainConfig:
     """``config`` with the folder of the ``ASSEMBLERL_LIBRARY`` variable as its library
     when it has none and the variable is set: the saved config then names the furniture
@@ -752,16 +767,7 @@ def train(
             "train into another folder"
         )
     eval_env = make_env_fn(config)()  # raises on any bad environment argument
-    rollout = config.n_steps * config.n_envs
-    if config.steps <= rollout:
-        warnings.warn(
-            f"steps={config.steps} fit in one rollout (n_steps * n_envs = {rollout}): PPO "
-            "updates the policy after a full rollout and the run ends at its last step, "
-            "before that update, so this run makes no update and its final model is the "
-            "initial policy; give more steps or a smaller n_steps",
-            NoUpdateWarning,
-            stacklevel=2,
-        )
+    warn_if_no_update(config, "this run makes", stacklevel=3)
     run_dir.mkdir(parents=True, exist_ok=True)
     config.save(run_dir / CONFIG_FILE)
     state = {"timesteps": 0, "wall_time": 0.0}
