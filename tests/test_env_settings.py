@@ -33,13 +33,17 @@ def _correct_sequence(env: AssemblyEnv) -> list[int]:
 
 def test_derived_n_th_follows_d_th():
     table = load_furniture("proc_table_s0")
-    default, tight = preset_for(table, n_points=5000), preset_for(table, n_points=5000, d_th=0.005)
+    default = preset_for(table, n_points=5000)
+    with pytest.warns(VacuousThresholdWarning, match=r"n_th \(7632\)"):  # >= 5000 points
+        tight = preset_for(table, n_points=5000, d_th=0.005)
     assert default.n_th == max(10, 2 * sampling_noise(table, 5000, 0.015))
     assert tight.d_th == 0.005 and tight.n_th == max(10, 2 * sampling_noise(table, 5000, 0.005))
     # at 5 mm a perfect table already has far more far points than at 1.5 cm
     assert tight.n_th > 2 * default.n_th
-    # the env's perfect assembly passes Alg. 1's count at the tighter distance too
-    env = AssemblyEnv(**{**FAST, "n_points": 5000}, d_th=0.005)
+    # the env's perfect assembly passes Alg. 1's count at the tighter distance too (as
+    # would any: the count cannot exceed that n_th)
+    with pytest.warns(VacuousThresholdWarning):
+        env = AssemblyEnv(**{**FAST, "n_points": 5000}, d_th=0.005)
     env.reset(seed=0)
     rewards = [env.step(a)[1] for a in _correct_sequence(env)]
     assert rewards == [5.0] * 4
