@@ -408,7 +408,8 @@ def run_grid(
                 if workers is not None
                 else max(1, int(ray.cluster_resources().get("CPU", 1)))
             )
-            return _run_cells(cells, grid_dir, base, n, submit_ray, cancel)
+            finished = {i: _finished_cell(c, grid_dir, base) for i, c in enumerate(cells)}
+            return _run_cells(cells, grid_dir, finished, n, submit_ray, cancel)
     _write_record(grid_dir, record)
     n = workers if workers is not None else (os.cpu_count() or 1)
     if n == 1:
@@ -421,6 +422,9 @@ def run_grid(
             except Exception as exc:
                 raise GridCellFailed(grid_dir, c, exc, len(results), len(cells)) from exc
         return results
+    finished = {i: _finished_cell(c, grid_dir, base) for i, c in enumerate(cells)}
+    if all(result is not None for result in finished.values()):
+        return list(finished.values())  # type: ignore[arg-type]  # a rerun: no pool to start
     with one_thread_per_worker(), cell_pool(n) as pool:
 
         def submit_local(i: int) -> Future:
@@ -428,13 +432,13 @@ def run_grid(
 
         # the workers got the Ctrl-C too (deferred, cell_pool): their runs stop after
         # the current step
-        return _run_cells(cells, grid_dir, base, n, submit_local, lambda running: None)
+        return _run_cells(cells, grid_dir, finished, n, submit_local, lambda running: None)
 
 
 def _run_cells(
     cells: Sequence[Cell],
     grid_dir: Path,
-    base: TrainConfig,
+    finished: dict[int, CellResult | None],
     n: int,
     submit: Callable[[int], Future],
     interrupt: Callable[[set[Future]], None],
@@ -443,10 +447,10 @@ def _run_cells(
     ``i``). A failure starts no further cell and lets the running ones finish (their
     work is kept), then :class:`GridCellFailed` names the first failed cell in the
     grid's order; a Ctrl-C calls ``interrupt`` with the running cells, waits for them
-    and raises :class:`GridInterrupted`. Finished cells are read here, not run."""
-    finished = {i: _finished_cell(c, grid_dir, base) for i, c in enumerate(cells)}
+    and raises :class:`GridInterrupted`. ``finished``: the results of the cells that
+    finished before (read in this process, not run), None for the others."""
     todo = [i for i, result in finished.items() if result is None]
-    if not todo:  # a rerun of a finished grid: no worker process to start per cell
+    if not todo:
         return [finished[i] for i in range(len(cells))]  # type: ignore[misc]
     futures: list[Future | None] = [None] * len(cells)
     queue = iter(todo)
