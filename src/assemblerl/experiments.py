@@ -300,7 +300,7 @@ def check_cells(cells: Sequence[Cell], grid_dir: str | os.PathLike[str], base: T
                 args["registration"],
                 args["encoder"],
                 args["scatter"],
-                args.get("reward_kwargs") or {},
+                args.get("reward_kwargs"),
             )
         except ArgumentError as exc:
             raise GridError(str(exc)) from exc
@@ -382,6 +382,7 @@ def run_grid(
     warn_if_no_update(base, "every cell makes", stacklevel=2)  # once, not once per cell
     record = grid_record(grid_dir / GRID_FILE, base, cells)
     base_dict = asdict(base)
+    finished = {i: _finished_cell(c, grid_dir, base) for i, c in enumerate(cells)}
     if backend == "ray":
         # connected before anything is written: a cluster that cannot be reached leaves
         # the grid directory as it was
@@ -408,7 +409,6 @@ def run_grid(
                 if workers is not None
                 else max(1, int(ray.cluster_resources().get("CPU", 1)))
             )
-            finished = {i: _finished_cell(c, grid_dir, base) for i, c in enumerate(cells)}
             return _run_cells(cells, grid_dir, finished, n, submit_ray, cancel)
     _write_record(grid_dir, record)
     n = workers if workers is not None else (os.cpu_count() or 1)
@@ -422,7 +422,6 @@ def run_grid(
             except Exception as exc:
                 raise GridCellFailed(grid_dir, c, exc, len(results), len(cells)) from exc
         return results
-    finished = {i: _finished_cell(c, grid_dir, base) for i, c in enumerate(cells)}
     if all(result is not None for result in finished.values()):
         return list(finished.values())  # type: ignore[arg-type]  # a rerun: no pool to start
     with one_thread_per_worker(), cell_pool(n) as pool:

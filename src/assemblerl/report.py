@@ -296,8 +296,9 @@ _CSV_KINDS = {
     "finished": "flag",
 }
 CSV_FIELDS = tuple(_CSV_KINDS)
-_CSV_FLAGS = {"yes": True, "no": False}
-"""How a ``flag`` column is written and read."""
+_FLAG_TEXT = {True: "yes", False: "no"}
+"""How a ``flag`` column is written (and read back, :data:`_CSV_FLAGS`)."""
+_CSV_FLAGS = {text: flag for flag, text in _FLAG_TEXT.items()}
 _CSV_ADDED = {"finished": True}
 """Columns added after results.csv files were first kept (in ``docs/``), and what a
 file without the column means: those grids had finished."""
@@ -309,10 +310,9 @@ def _csv_text(records: list[RunRecord]) -> str:
     writer.writeheader()
     for r in records:
         row = {f: getattr(r, f) for f in CSV_FIELDS}
-        for f in CSV_FIELDS:
-            if _CSV_KINDS[f] == "flag":
-                row[f] = "yes" if row[f] else "no"
-        writer.writerow(row)
+        writer.writerow(
+            {f: _FLAG_TEXT[v] if _CSV_KINDS[f] == "flag" else v for f, v in row.items()}
+        )
     return buffer.getvalue()
 
 

@@ -63,6 +63,7 @@ from assemblerl.furniture.procedural import DEFAULT_FURNITURE
 from assemblerl.plugins import spec_basename
 from assemblerl.policy import policy_kwargs
 from assemblerl.provenance import environment_record
+from assemblerl.reward.scoring import CacheStats
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
@@ -608,9 +609,7 @@ class EvaluationCallback(BaseCallback):
         """The score cache's hit rate over the training envs' steps so far in this
         process (not the evaluation env's: its deterministic episodes repeat states)."""
         stats = self.training_env.env_method("cache_stats")
-        hits = sum(s["hits"] for s in stats)
-        total = hits + sum(s["misses"] for s in stats)
-        return hits / total if total else 0.0
+        return CacheStats(sum(s["hits"] for s in stats), sum(s["misses"] for s in stats)).hit_rate
 
     def checkpoint(self) -> None:
         folder = self.run_dir / CHECKPOINTS

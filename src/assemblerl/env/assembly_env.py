@@ -33,7 +33,6 @@ from assemblerl.geometry.transforms import is_rigid, make_pose
 from assemblerl.groundtruth import GroundTruth
 from assemblerl.presets import Preset, preset_for, resolve_name, with_overrides
 from assemblerl.reward import StepContext, make_reward
-from assemblerl.reward.base import reward_class
 from assemblerl.reward.scoring import CloudScorer, Score, ScorerConfig, check_registration
 
 FEATURE_DIM = 256
@@ -145,14 +144,12 @@ def check_names(
 ) -> None:
     """The :class:`ArgumentError` an env with these names (and reward settings) would
     raise when built, without building it (e.g. for a grid, before anything is written)."""
-    if reward_kwargs is None:
-        reward_class(reward)
-    elif not isinstance(reward_kwargs, dict):
+    if reward_kwargs is not None and not isinstance(reward_kwargs, dict):
         raise ArgumentError(
             f"reward_kwargs must be a dict of reward settings, got {reward_kwargs!r}"
         )
-    else:  # builds the reward: its settings are checked (a preset's n_th is a valid one)
-        make_reward(reward, None, **reward_kwargs)
+    # builds the reward, so its settings are checked too (a preset's n_th is a valid one)
+    make_reward(reward, None, **(reward_kwargs or {}))
     check_registration(registration)
     if isinstance(encoder, str):
         encoder_factory(encoder)
