@@ -206,6 +206,7 @@ def test_bad_arguments():
         ({"scatter": "magic"}, "scatter must be"),
         ({"obs_layout": "magic"}, "obs_layout must be"),
         ({"icp_backend": "magic"}, "unknown ICP backend 'magic'; valid: "),
+        ({"icp_fast": "no"}, "icp_fast must be True or False, got 'no'"),
         ({"reward_kwargs": {"colour": 1}}, "has no settings"),
     ]
     for kwargs, message in bad:

@@ -13,6 +13,7 @@ import torch
 from gymnasium.utils.env_checker import check_env
 
 import assemblerl.env  # noqa: F401  (registers the ids)
+from assemblerl.assembly.actions import decode
 from assemblerl.env import AssemblyEnv
 from assemblerl.env.assembly_env import LIBRARY_ENV
 from assemblerl.errors import ArgumentError, VacuousThresholdWarning
@@ -23,6 +24,7 @@ from assemblerl.furniture.library import load_furniture
 from assemblerl.furniture.model import Furniture, Part
 from assemblerl.oracle import correct_sequences
 from assemblerl.presets import Preset, preset_for, sampling_noise
+from assemblerl.reward.scoring import CloudScorer
 
 FAST = dict(furniture="proc_table_s0", encoder="descriptor", n_points=2000)
 
@@ -228,6 +230,45 @@ def test_official_mode_follows_the_rewards_own_n_th():
     env.reset(seed=0)
     _, reward, _, _, _ = env.step(action)
     assert reward == 5.0 and not np.allclose(env.state.poses[seed], before)
+
+
+def test_official_mode_follows_only_steps_passing_both_tests():
+    """A step whose incorrectness is within n_th but whose incompleteness did not
+    decrease fails Alg. 1 (the paper's reward ends there): the assembly must not follow
+    its ICP, whatever the reward (here `cor`, which ignores incompleteness, with an n_th
+    that every step passes). A correct step, which passes both, is followed."""
+    env = AssemblyEnv(**FAST, registration="official", reward="cor", reward_kwargs={"n_th": 10**6})
+    _, info = env.reset(seed=0)
+    seed, start = env.furniture.seed, info["incompleteness"]
+    before = env.state.poses[seed].copy()
+    followed = {}
+    for action in map(int, np.flatnonzero(env.action_masks())):
+        env.reset(seed=0)
+        _, reward, _, _, info = env.step(action)
+        assert reward == 5.0  # every step passes cor's n_th
+        moved = not np.array_equal(env.state.poses[seed], before)
+        followed.setdefault((info["incompleteness"] < start, moved), action)
+    # steps of both kinds occur; each is followed exactly when incompleteness decreased
+    assert set(followed) == {(True, True), (False, False)}
+
+
+def test_icp_fast_false_scores_with_the_exact_reference():
+    """icp_fast=False: the env's official mode scores each state with the plain
+    full-resolution ICP loop (ScorerConfig(fast=None)), the same score a scorer of that
+    config gives the same state; the default refines coarse to fine."""
+    exact = AssemblyEnv(**FAST, registration="official", icp_fast=False, cache_size=0)
+    assert exact.scorer.config.fast is None
+    assert AssemblyEnv(**FAST, registration="official").scorer.config.fast is not None
+    reference = CloudScorer(exact.furniture, exact.scorer.config)
+    exact.reset(seed=0)
+    for action in _correct_sequence(exact)[:2]:
+        state = exact.state
+        _, _, _, _, info = exact.step(action)
+        furniture = exact.furniture
+        act = decode(action, furniture.n_parts, furniture.sites_per_part)
+        want = reference.score(state.apply(furniture, act)[0])
+        assert info["incompleteness"] == want.measures.incompleteness
+        assert info["incorrectness"] == want.measures.incorrectness
 
 
 def test_rgb_array_frames():

@@ -29,11 +29,18 @@ from assemblerl.furniture.library import load_furniture
 from assemblerl.furniture.model import MAX_SITES_PER_PART, Furniture
 from assemblerl.furniture.procedural import DEFAULT_FURNITURE
 from assemblerl.geometry.icp import ICPConfig
+from assemblerl.geometry.refine import FastICPConfig
 from assemblerl.geometry.transforms import is_rigid, make_pose
 from assemblerl.groundtruth import GroundTruth
 from assemblerl.presets import Preset, preset_for, resolve_name, with_overrides
 from assemblerl.reward import StepContext, make_reward
-from assemblerl.reward.scoring import CloudScorer, Score, ScorerConfig, check_registration
+from assemblerl.reward.scoring import (
+    CloudScorer,
+    Score,
+    ScorerConfig,
+    check_registration,
+    decisions,
+)
 
 FEATURE_DIM = 256
 LIBRARY_ENV = "ASSEMBLERL_LIBRARY"
@@ -209,7 +216,10 @@ class AssemblyEnv(gym.Env):
     the overrides ``n_points``, ``n_th``, ``d_th``, ``max_steps``, ``seed_part``,
     ``scatter`` (``"fixed"`` or ``"episode"``), ``pose_seed``, ``sites_per_part``, ``cache_size``,
     ``reward_kwargs``, ``obs_layout``; ``icp_backend`` (``"auto"``, ``"numpy"`` or
-    ``"numba"``, see :class:`~assemblerl.geometry.icp.ICPConfig`); ``sample_seed`` (the
+    ``"numba"``, see :class:`~assemblerl.geometry.icp.ICPConfig`); ``icp_fast`` (True,
+    the default: ``official`` and ``robust`` modes refine coarse to fine; False: the
+    exact full-resolution reference, the plain ICP loop in ``official`` mode, at the
+    reference's cost; see :mod:`assemblerl.reward.scoring`); ``sample_seed`` (the
     seed of the clouds' sampling); ``render_mode`` (None or ``"rgb_array"``: see
     :meth:`render`). The overrides replace the fields of ``preset`` when one is given.
 
@@ -239,6 +249,7 @@ class AssemblyEnv(gym.Env):
         cache_size: int = 2048,
         sample_seed: int = 0,
         icp_backend: str = "auto",
+        icp_fast: bool = True,
         pose_seed: int | None = None,
         reward_kwargs: dict[str, Any] | None = None,
         obs_layout: str = "flat",
@@ -280,6 +291,8 @@ class AssemblyEnv(gym.Env):
             or not isinstance(seed_part, (str, int, np.integer))
         ):
             raise ArgumentError(f"seed_part must be a part name or index, got {seed_part!r}")
+        if not isinstance(icp_fast, (bool, np.bool_)):
+            raise ArgumentError(f"icp_fast must be True or False, got {icp_fast!r}")
         cache_size = check_count("cache_size", cache_size, 0)
         sample_seed = check_count("sample_seed", sample_seed, 0)
         if pose_seed is not None:
@@ -318,6 +331,7 @@ class AssemblyEnv(gym.Env):
                 # a cached score keeps its clouds only for a reward that reads them
                 keep_clouds=getattr(self.reward_fn, "reads_clouds", True),
                 icp=ICPConfig(backend=icp_backend),
+                fast=FastICPConfig() if icp_fast else None,
             ),
         )
         self.ground_truth = GroundTruth(self.furniture)
@@ -528,7 +542,7 @@ class AssemblyEnv(gym.Env):
         )
         result = self.reward_fn.step(ctx)
         if score is not None:
-            state = self._follow_registration(state, score)
+            state = self._follow_registration(state, self._score, score)
             self._score = score
         self.state = state
         terminated = bool(state.complete or result.terminated)
@@ -543,17 +557,23 @@ class AssemblyEnv(gym.Env):
         if self.state is None:
             raise ResetNeeded(f"call reset() before {what}()")
 
-    def _follow_registration(self, state: AssemblyState, score: Score) -> AssemblyState:
-        """Official mode: after a step whose incorrectness is within ``n_th`` (the +5
-        steps of Alg. 1), move the assembly by the ICP result, as the official code
-        does, so the next registration starts aligned. ``n_th`` is the reward's own
-        (``reward_kwargs={"n_th": ...}``) when it has one, else the preset's: the
-        registration follows Alg. 1's test whatever the reward makes of the step, so
-        the ablations and baselines see the same mechanics as the paper's reward."""
+    def _follow_registration(
+        self, state: AssemblyState, previous: Score, score: Score
+    ) -> AssemblyState:
+        """Official mode: after a step that passes both of Alg. 1's tests (the +5
+        steps: incompleteness decreased from ``previous``, incorrectness within
+        ``n_th``), move the assembly by the ICP result, as the official code does
+        ("for the actions that fit both correctness and completeness measures, the
+        transformation computed by the ICP algorithm is used to manipulate the parts",
+        a comment in the paper's LaTeX source), so the next registration starts aligned.
+        ``n_th`` is the reward's own (``reward_kwargs={"n_th": ...}``) when it has one,
+        else the preset's: the registration follows Alg. 1's tests whatever the reward
+        makes of the step, so the ablations and baselines see the same mechanics as the
+        paper's reward."""
         if self.scorer.config.registration != "official":
             return state
         n_th = getattr(self.reward_fn.config, "n_th", self.preset.n_th)
-        if score.measures.incorrectness > n_th:
+        if not all(decisions(previous, score, n_th)):
             return state
         poses = state.poses.copy()
         moved = state.in_assembly

@@ -42,8 +42,9 @@ def _incompleteness_failed(ctx: StepContext) -> bool:
 
 @register_reward
 class AssembleRLReward(Reward):
-    """Alg. 1 exactly: -10 and end when incompleteness did not decrease, otherwise +5
-    when incorrectness <= n_th, else -5."""
+    """Alg. 1: -10 and end when incompleteness did not decrease, otherwise +5 when
+    incorrectness <= n_th, else -5 (``<=`` as the paper's text has it; Alg. 1 writes
+    ``<``, see :attr:`AlgorithmConfig.n_th`)."""
 
     name = "assemblerl"
     reads_clouds = False

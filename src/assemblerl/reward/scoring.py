@@ -10,8 +10,8 @@ Three registration modes:
 
 * ``"official"``: the official AssembleRL code's: point-to-point ICP with every point
   corresponding (5 m), up to 2000 iterations, started from the assembly's current pose.
-  The environment moves the assembly by the result after an accepted step, so the next
-  registration starts aligned.
+  The environment moves the assembly by the result after a step that passes both of
+  Alg. 1's tests, so the next registration starts aligned.
 * ``"robust"`` (default): independent of the initial pose. The cloud is sampled in the
   seed's frame, so the score depends on the set of connections only. The global
   multi-start search (:func:`~assemblerl.geometry.registration.multi_start`) runs once,
@@ -42,7 +42,8 @@ The measures differ slightly: on correct steps of the audit sequences of
 and Lack. Wrong steps, whose fit is poor and flat, differ more. Alg. 1's decisions
 agreed on 87 of 88 audit steps (the other on Liden, an incompleteness near tie); that
 benchmark prints the table.
-``fast=None`` gives the reference's decisions exactly, at the reference's cost.
+``fast=None`` (the environment's ``icp_fast=False``) gives the reference's decisions
+exactly, at the reference's cost.
 Whichever stages run, their ICP loops (and the voxel stage) run compiled with numba
 unless ``icp.backend`` says ``"numpy"`` (:mod:`assemblerl.geometry.compiled`: the same
 loops, 1.7-3.7x faster per score, results equal up to the last bits of the poses).
@@ -103,7 +104,7 @@ class ScorerConfig:
     d_th: float = 0.015
     """Incorrectness threshold, metres (Euclidean)."""
     registration: str = "robust"
-    """``"official"`` or ``"robust"`` (see the module docstring)."""
+    """``"official"``, ``"robust"`` or ``"global"`` (see the module docstring)."""
     sample_seed: int = 0
     """Seed of the target cloud and (with the connection set) of every partial cloud."""
     cache_size: int = 2048
@@ -261,8 +262,9 @@ class CloudScorer:
         return self._index
 
     def anchors(self, state: AssemblyState) -> np.ndarray:
-        """(<= n_anchor, 4, 4) distinct good global poses of the seed alone, in its frame,
-        best first (computed once)."""
+        """(k, 4, 4) distinct good global poses of the seed alone, in its frame
+        (computed once): the best pose's images under the seed's self-symmetries first,
+        then the search's other poses, best first; k <= ``n_anchor`` + (symmetries - 1)."""
         if self._anchors is None:
             seed_only = AssemblyState.initial(self.furniture, state.poses)
             source, _ = self.sample_partial(seed_only)
