@@ -33,7 +33,11 @@ SPEC = "my_rewards:part-median"
 def plugins(tmp_path, importable):
     """``examples/`` and ``tmp_path`` importable here and in child processes; the
     registries and the imported modules as they were afterwards."""
-    importable(EXAMPLES, tmp_path, modules=("my_rewards", "my_encoders", "broken_rewards"))
+    importable(
+        EXAMPLES,
+        tmp_path,
+        modules=("my_rewards", "my_encoders", "broken_rewards", "alias_encoders"),
+    )
     return tmp_path
 
 
@@ -65,6 +69,32 @@ def test_a_module_without_that_reward_lists_the_valid_names(plugins):
     with pytest.raises(ArgumentError, match="module 'my_rewards' registered no reward 'nope'") as e:
         reward_class("my_rewards:nope")
     assert "'part-median'" in str(e.value) and "'assemblerl'" in str(e.value)
+
+
+def test_a_module_spec_is_not_a_name_another_module_registered(plugins):
+    """MODULE:NAME is what MODULE registered: a built-in name behind another module (or
+    a plugin that registers a misspelt name) must not quietly give the built-in."""
+    reward_class(SPEC)  # my_rewards imported and registered
+    for spec in ("json:cd", "my_rewards:cd"):
+        with pytest.raises(ArgumentError, match=r"module '\w+' registered no reward 'cd'"):
+            reward_class(spec)
+    with pytest.raises(ArgumentError, match="module 'json' registered no part encoder"):
+        encoder_factory("json:pointnet2")
+    assert reward_class("assemblerl.reward.paper:cd") is reward_class("cd")  # where it is
+
+
+def test_a_module_registering_a_value_defined_elsewhere_is_its_own(plugins):
+    # a factory made with functools.partial is neither defined in the module nor one
+    # of its attributes: the names its import added are the module's
+    (plugins / "alias_encoders.py").write_text(
+        "import functools\n"
+        "from assemblerl.features.encoders import ENCODERS, DescriptorEncoder\n"
+        'ENCODERS["alias"] = functools.partial(DescriptorEncoder)\n'
+    )
+    factory = encoder_factory("alias_encoders:alias")
+    assert factory is encoder_factory("alias_encoders:alias")  # imported once, still its own
+    with pytest.raises(ArgumentError, match="registered no part encoder 'descriptor'"):
+        encoder_factory("alias_encoders:descriptor")  # imported there, not registered
 
 
 def test_a_missing_dependency_of_the_module_is_not_hidden(plugins):

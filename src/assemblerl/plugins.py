@@ -12,6 +12,8 @@ there too: installed, or on ``PYTHONPATH``.
 from __future__ import annotations
 
 import importlib
+from collections.abc import Mapping
+from typing import Any
 
 from assemblerl.errors import ArgumentError
 
@@ -33,14 +35,18 @@ def spec_basename(spec: str, kind: str) -> str:
     return split_spec(spec, kind)[1]
 
 
-def import_spec(spec: str, kind: str) -> tuple[str | None, str]:
+def import_spec(
+    spec: str, kind: str, registry: Mapping[str, Any] | None = None
+) -> tuple[str | None, str]:
     """Import the module of ``spec`` (if it names one) and return ``(module, name)``.
 
     A module that cannot be found is an :class:`ArgumentError` saying how to make it
     importable; a module that is found but fails to import (a dependency of its own
-    missing, a bug) raises what it raised, traceback and all."""
+    missing, a bug) raises what it raised, traceback and all. ``registry``: the names
+    the import adds to it are remembered as the module's (see :func:`lookup_spec`)."""
     module, name = split_spec(spec, kind)
     if module is not None:
+        before = dict(registry) if registry is not None else {}
         try:
             importlib.import_module(module)
         except ModuleNotFoundError as exc:
@@ -53,7 +59,40 @@ def import_spec(spec: str, kind: str) -> tuple[str | None, str]:
                 f"current folder: run PYTHONPATH=FOLDER assemblerl ..., FOLDER holding "
                 f"{missing.replace('.', '/')}.py or its package)"
             ) from None
+        if registry is not None:
+            added = {k for k, v in registry.items() if before.get(k) is not v}
+            _REGISTERED.setdefault((id(registry), module), set()).update(added)
     return module, name
+
+
+_REGISTERED: dict[tuple[int, str], set[str]] = {}
+"""(registry, module) -> the names that importing the module added to the registry."""
+
+
+def _belongs(value: Any, module: str, name: str, registry: Mapping[str, Any]) -> bool:
+    """Did ``module`` register ``value`` under ``name``: the name was added while
+    :func:`import_spec` imported it, or the value was defined in the module or its
+    package (for a module imported before the first spec named it, whose import this
+    module did not see)."""
+    if name in _REGISTERED.get((id(registry), module), ()):
+        return True
+    defined = getattr(value, "__module__", None)
+    return isinstance(defined, str) and (defined == module or defined.startswith(module + "."))
+
+
+def lookup_spec(spec: str, kind: str, registry: Mapping[str, Any]) -> Any:
+    """What ``registry`` holds under ``spec`` (``NAME``, or ``MODULE:NAME``, whose module
+    is imported first). :class:`ArgumentError`, listing the registered names, for an
+    unknown name, and for a ``MODULE:NAME`` whose module did not register ``NAME``:
+    ``json:cd`` is not the built-in ``cd``, else a plugin that registers a misspelt
+    name would quietly run the built-in one. (A module imported before the first spec
+    named it, that registers a value defined in another package, is not recognised as
+    its registrar: name it by its plain name.)"""
+    module, name = import_spec(spec, kind, registry)
+    value = registry.get(name)
+    if value is None or (module is not None and not _belongs(value, module, name, registry)):
+        raise ArgumentError(unknown_name(spec, module, name, kind, sorted(registry)))
+    return value
 
 
 def unknown_name(spec: str, module: str | None, name: str, kind: str, valid: list[str]) -> str:

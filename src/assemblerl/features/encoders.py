@@ -23,10 +23,9 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import torch
 
-from assemblerl.errors import ArgumentError
 from assemblerl.features.descriptors import DESCRIPTOR_DIM, as_point_cloud, part_descriptor
 from assemblerl.features.pointnet2 import PointNet2, load_encoder_weights
-from assemblerl.plugins import import_spec, unknown_name
+from assemblerl.plugins import lookup_spec
 
 __all__ = [
     "DEFAULT_WEIGHTS",
@@ -259,11 +258,7 @@ def encoder_factory(spec: str) -> Callable[..., PartEncoder]:
     ``spec`` is a key of :data:`ENCODERS`, or ``MODULE:NAME``: ``MODULE`` is imported
     first and adds ``NAME`` to :data:`ENCODERS` (a factory of :class:`PartEncoder`
     taking no arguments; see :mod:`assemblerl.plugins`)."""
-    module, name = import_spec(spec, "part encoder")
-    factory = ENCODERS.get(name)
-    if factory is None:
-        raise ArgumentError(unknown_name(spec, module, name, "part encoder", sorted(ENCODERS)))
-    return factory
+    return lookup_spec(spec, "part encoder", ENCODERS)
 
 
 def make_encoder(name: str, **kwargs: object) -> PartEncoder:

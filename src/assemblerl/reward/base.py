@@ -24,7 +24,7 @@ from typing import ClassVar
 
 from assemblerl.assembly.state import Outcome
 from assemblerl.errors import ArgumentError
-from assemblerl.plugins import import_spec, unknown_name
+from assemblerl.plugins import lookup_spec
 from assemblerl.presets import Preset
 from assemblerl.reward.scoring import Score
 
@@ -159,11 +159,7 @@ def reward_class(spec: str) -> type[Reward]:
     ``PYTHONPATH``)."""
     if not isinstance(spec, str):
         raise ArgumentError(f"reward must be a name (str), got {spec!r}; valid: {reward_names()}")
-    module, name = import_spec(spec, "reward")
-    cls = REWARDS.get(name)
-    if cls is None:
-        raise ArgumentError(unknown_name(spec, module, name, "reward", reward_names()))
-    return cls
+    return lookup_spec(spec, "reward", REWARDS)
 
 
 def make_reward(name: str, preset: Preset | None = None, **overrides: object) -> Reward:
