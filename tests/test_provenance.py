@@ -151,3 +151,31 @@ def test_the_environment_command_shows_what_a_training_of_the_command_records():
     assert record["float_fingerprint"] == _fingerprint_in_a_process(**pinned)
     table = _python("-m", "assemblerl", "environment", "--threads", "2")
     assert "torch 2," in table and _fingerprint_in_a_process(2, **pinned) in table
+
+
+def test_source_commit_is_dirty_with_a_new_module_under_src(tmp_path):
+    def git(*args):
+        subprocess.run(
+            ["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t", *args],
+            check=True,
+            capture_output=True,
+        )
+
+    (tmp_path / "src").mkdir()
+    (tmp_path / "src" / "a.py").write_text("x = 1\n")
+    (tmp_path / ".gitignore").write_text("__pycache__/\n")
+    git("init", "-q")
+    git("add", ".")
+    git("commit", "-q", "-m", "one")
+    clean = provenance.source_commit(tmp_path)
+    assert clean is not None and len(clean) == 40
+    (tmp_path / "src" / "__pycache__").mkdir()
+    (tmp_path / "src" / "__pycache__" / "a.pyc").write_bytes(b"")  # ignored
+    (tmp_path / "notes.txt").write_text("outside src\n")  # not the package
+    assert provenance.source_commit(tmp_path) == clean
+    (tmp_path / "src" / "b.py").write_text("y = 2\n")  # an untracked module
+    assert provenance.source_commit(tmp_path) == clean + "+dirty"
+    (tmp_path / "src" / "b.py").unlink()
+    (tmp_path / "src" / "a.py").write_text("x = 2\n")  # a changed one
+    assert provenance.source_commit(tmp_path) == clean + "+dirty"
+    assert provenance.source_commit(tmp_path / "src") is None  # not a checkout's root

@@ -125,10 +125,12 @@ def pin_vector_path(
     return PINNED_VECTOR_PATH
 
 
-def source_commit() -> str | None:
-    """The git commit of the package's source tree (``+dirty`` with uncommitted
-    changes), or None when it is not a git checkout (an installed wheel)."""
-    root = Path(__file__).resolve().parents[2]
+def source_commit(root: Path | None = None) -> str | None:
+    """The git commit of the package's source tree (``+dirty`` with uncommitted changes
+    under ``src/``, a new file not ignored by ``.gitignore`` included: a module added
+    for an experiment changes what ran), or None when it is not a git checkout (an
+    installed wheel). ``root``: the checkout (default: this package's)."""
+    root = Path(__file__).resolve().parents[2] if root is None else Path(root)
     if not (root / ".git").exists():
         return None
 
@@ -140,7 +142,7 @@ def source_commit() -> str | None:
         head = git("rev-parse", "HEAD")
         if head.returncode != 0:
             return None
-        dirty = git("status", "--porcelain", "--untracked-files=no", "--", "src")
+        dirty = git("status", "--porcelain", "--untracked-files=normal", "--", "src")
         return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         return None
