@@ -491,13 +491,15 @@ def test_results_csv_keeps_whether_a_run_finished_and_reads_older_files(grid, tm
     text = (grid / "results.csv").read_text()
     assert [r.finished for r in read_results_csv(grid / "results.csv")] == [True, True, False]
     # results.csv files kept before the column existed (docs/) were of finished grids
+    # (the algorithm column came after it)
     older = tmp_path / "older.csv"
-    lines = [line.rsplit(",", 1)[0] for line in text.splitlines()]
+    lines = [line.rsplit(",", 2)[0] for line in text.splitlines()]
     assert lines[0].endswith(",run_dir")
     older.write_text("\n".join(lines) + "\n")
     assert [r.finished for r in read_results_csv(older)] == [True, True, True]
     bad = tmp_path / "bad.csv"
-    bad.write_text(text.replace(",no\n", ",maybe\n"))
+    assert text.count(",no,") == 1
+    bad.write_text(text.replace(",no,", ",maybe,"))
     with pytest.raises(ReportError, match=r"line 4: 'finished' must be yes or no, got 'maybe'"):
         read_results_csv(bad)
 

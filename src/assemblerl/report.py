@@ -24,6 +24,7 @@ from assemblerl.training import (
     FINAL_MODEL,
     SUMMARY_FILE,
     RunDirectoryError,
+    TrainConfig,
     atomic_write_text,
     read_json,
     read_metrics,
@@ -79,6 +80,10 @@ class RunRecord:
     finished: bool = True
     """The run wrote its ``final_model.zip`` (training writes it last); an unfinished
     run (still training, or stopped) counts at its last evaluation."""
+    algorithm: str = "maskable_ppo"
+    """``maskable_ppo`` or ``ppo`` (:attr:`~assemblerl.training.TrainConfig.algorithm`):
+    a grid folder can hold both (their run names differ), and the report keeps them
+    apart."""
 
     @property
     def connections(self) -> float:
@@ -95,6 +100,18 @@ def _read_object(path: Path, what: str) -> dict[str, Any]:
             f"{path}: the run's {what} is not a JSON object (got {type(data).__name__})"
         )
     return data
+
+
+_DEFAULT_MASKED = TrainConfig.__dataclass_fields__["masked"].default
+_ALGORITHMS = ("maskable_ppo", "ppo")
+
+
+def algorithm_of_run_name(name: str) -> str:
+    """The algorithm in a run name (``{furniture}__{reward}__{algorithm}__s{seed}``,
+    :meth:`~assemblerl.training.TrainConfig.run_name`), for results.csv files written
+    before they had the column; ``"unknown"`` for another name."""
+    parts = name.split("__")
+    return parts[-2] if len(parts) >= 4 and parts[-2] in _ALGORITHMS else "unknown"
 
 
 _KINDS = {
@@ -160,8 +177,13 @@ def _record(run: Path) -> RunRecord:
         _value(last, key, "rate", summary_path, optional=True, within="last_evaluation")
         for key in ("sr_con", "sr_a")
     )
+    masked = config.get("masked", _DEFAULT_MASKED)
+    if not isinstance(masked, bool):
+        raise RunDirectoryError(f"{config_path}: 'masked' must be true or false, got {masked!r}")
     first_step = _value(summary, "first_solved_step", "count", summary_path, optional=True)
     first_seconds = _value(summary, "first_solved_seconds", "seconds", summary_path, optional=True)
+    if furniture.endswith(".xml"):  # a path to a file: named by its stem, as its run
+        furniture = Path(furniture).stem
     return RunRecord(
         furniture=_XML_TO_SHORT.get(furniture, furniture),
         reward=_value(config, "reward", "name", config_path),
@@ -175,6 +197,7 @@ def _record(run: Path) -> RunRecord:
         first_solved_seconds=None if first_seconds is None else float(first_seconds),
         run_dir=run,
         finished=(run / FINAL_MODEL).is_file(),
+        algorithm="maskable_ppo" if masked else "ppo",
     )
 
 
@@ -194,43 +217,70 @@ def _by(records, *keys):
 
 
 def _mean_std(values) -> str:
+    """``mean ± std``; ``-`` for no values (no seed to count)."""
     values = np.asarray(values, dtype=float)
+    if values.size == 0:
+        return "-"
     return f"{values.mean():.1f} ± {values.std():.1f}"
 
 
+def _several_algorithms(records: list[RunRecord]) -> bool:
+    return len({r.algorithm for r in records}) > 1
+
+
+def _label(name: str, algorithm: str, several: bool) -> str:
+    """A reward's (or furniture's) name, with its algorithm when the runs have several."""
+    return f"{name} ({algorithm})" if several else name
+
+
 def reward_rows(records: list[RunRecord], rewards) -> list[dict]:
-    """Per reward: SR_a (assembled furniture) and SR_con (correct connections) per seed,
-    summed over furniture, then mean ± std over seeds."""
+    """Per reward (and algorithm, when the runs have several): SR_a (assembled
+    furniture) and SR_con (correct connections) per seed, summed over furniture, then
+    mean ± std over seeds.
+
+    Only seeds with a run of every furniture of the row count: a seed missing one (not
+    run yet, or not evaluated) would sum fewer furniture against the same totals. The
+    row's ``missing`` names the furniture each left-out seed lacks."""
+    several = _several_algorithms(records)
     rows = []
     for reward in rewards:
         mine = [r for r in records if r.reward == reward]
-        if not mine:
-            continue
-        per_seed = _by(mine, "seed")
-        furniture = sorted({r.furniture for r in mine})
-        n_conn = sum(_by(mine, "furniture")[(f,)][0].n_parts - 1 for f in furniture)
-        rows.append(
-            {
-                "reward": reward,
-                "seeds": len(per_seed),
-                "furniture": len(furniture),
-                "furniture_names": furniture,
-                "connections": n_conn,
-                "sr_a": [sum(r.sr_a for r in runs) for runs in per_seed.values()],
-                "sr_con": [sum(r.connections for r in runs) for runs in per_seed.values()],
-            }
-        )
+        for (algorithm,), runs in sorted(_by(mine, "algorithm").items()):
+            furniture = sorted({r.furniture for r in runs})
+            complete, missing = [], {}
+            for (seed,), seed_runs in sorted(_by(runs, "seed").items()):
+                lacking = sorted(set(furniture) - {r.furniture for r in seed_runs})
+                if lacking:
+                    missing[seed] = lacking
+                else:
+                    complete.append(seed_runs)
+            parts = {r.furniture: r.n_parts for r in runs}
+            rows.append(
+                {
+                    "reward": reward,
+                    "algorithm": algorithm,
+                    "label": _label(reward, algorithm, several),
+                    "seeds": len(complete),
+                    "furniture": len(furniture),
+                    "furniture_names": furniture,
+                    "connections": sum(parts[f] - 1 for f in furniture),
+                    "sr_a": [sum(r.sr_a for r in seed_runs) for seed_runs in complete],
+                    "sr_con": [sum(r.connections for r in seed_runs) for seed_runs in complete],
+                    "missing": missing,
+                }
+            )
     return rows
 
 
 def _reward_table(records, rewards, paper) -> str:
-    """One row per reward; the paper's SR_a / SR_con beside ours only where the reward ran
-    on the paper's 11 furniture (sums over other furniture are not comparable), else they
-    follow the table as a reference."""
+    """One row per reward (and algorithm); the paper's SR_a / SR_con beside ours only
+    where the reward ran on the paper's 11 furniture (sums over other furniture are not
+    comparable), else they follow the table as a reference. Seeds left out for a
+    missing run are named below the table."""
     out = io.StringIO()
     out.write("| reward | SR_a (ours) | SR_a (paper) | SR_con (ours) | SR_con (paper) | seeds |\n")
     out.write("|---|---|---|---|---|---|\n")
-    apart = []
+    apart, left_out = [], []
     for row in reward_rows(records, rewards):
         p = paper.get(row["reward"])
         paper_a = paper_c = "-"
@@ -238,19 +288,35 @@ def _reward_table(records, rewards, paper) -> str:
             paper_a, paper_c = f"{p[0]}/11", f"{p[1]}/44"
         elif p:
             apart.append(f"{row['reward']} {p[0]}/11, {p[1]}/44")
+        seeds = str(row["seeds"])
+        if row["missing"]:
+            seeds += f" of {row['seeds'] + len(row['missing'])}"
+            lacks = "; ".join(
+                f"seed {seed} has no run of {', '.join(names)}"
+                for seed, names in row["missing"].items()
+            )
+            left_out.append(f"{row['label']}: {lacks}")
         out.write(
-            f"| {row['reward']} | {_mean_std(row['sr_a'])} / {row['furniture']} | {paper_a} | "
-            f"{_mean_std(row['sr_con'])} / {row['connections']} | {paper_c} | {row['seeds']} |\n"
+            f"| {row['label']} | {_mean_std(row['sr_a'])} / {row['furniture']} | {paper_a} | "
+            f"{_mean_std(row['sr_con'])} / {row['connections']} | {paper_c} | {seeds} |\n"
+        )
+    if left_out:
+        out.write(
+            "\nSeeds without a run (with a summary) of every furniture of their row are "
+            f"left out of it: {'. '.join(left_out)}.\n"
         )
     if apart:
         out.write(
             "\nNot the paper's 11 furniture, so the paper's figures (SR_a, SR_con) are not "
-            f"beside ours: {'; '.join(apart)}.\n"
+            f"beside ours: {'; '.join(dict.fromkeys(apart))}.\n"
         )
     return out.getvalue()
 
 
 def _table1(records) -> str:
+    """One row per furniture (and algorithm, when the runs have several): SR_con of the
+    paper's reward and of ours, mean ± std over seeds, and the step each seed of ours
+    first solved it."""
     out = io.StringIO()
     out.write(
         "| furniture | parts | complexity (paper: correct / all) | all sequences (Eq. 3) | "
@@ -258,21 +324,29 @@ def _table1(records) -> str:
         "first solved by assemblerl-plus (steps, per seed) |\n"
     )
     out.write("|---|---|---|---|---|---|---|---|\n")
-    groups = _by(records, "furniture", "reward")
-    for name in sorted({r.furniture for r in records}):
+    several = _several_algorithms(records)
+    groups = _by(records, "furniture", "algorithm", "reward")
+    for name, algorithm in sorted({(r.furniture, r.algorithm) for r in records}):
         any_run = next(r for r in records if r.furniture == name)
         n = any_run.n_parts
         paper = PAPER_TABLE1.get(name)
         cells = []
         for reward in ("assemblerl", "assemblerl-plus"):
-            runs = groups.get((name, reward), [])
+            runs = groups.get((name, algorithm, reward), [])
             cells.append(
                 "-" if not runs else f"{_mean_std([r.connections for r in runs])} / {n - 1}"
             )
-        solved = [r.first_solved_step for r in groups.get((name, "assemblerl-plus"), [])]
-        solved_txt = ", ".join("-" if s is None else str(s) for s in solved) or "-"
+        solved = sorted(groups.get((name, algorithm, "assemblerl-plus"), []), key=lambda r: r.seed)
+        solved_txt = (
+            ", ".join(
+                f"s{r.seed} " + ("-" if r.first_solved_step is None else str(r.first_solved_step))
+                for r in solved
+            )
+            or "-"
+        )
         out.write(
-            f"| {name} | {n} | {paper[1] + ' / ' + paper[2] if paper else '-'} | "
+            f"| {_label(name, algorithm, several)} | {n} | "
+            f"{paper[1] + ' / ' + paper[2] if paper else '-'} | "
             f"{n_sequences(n):.3g} | {f'{paper[3][0]}/{paper[3][1]}' if paper else '-'} | "
             f"{cells[0]} | {cells[1]} | {solved_txt} |\n"
         )
@@ -294,14 +368,19 @@ _CSV_KINDS = {
     "first_solved_seconds": "seconds",
     "run_dir": "name",
     "finished": "flag",
+    "algorithm": "name",
 }
 CSV_FIELDS = tuple(_CSV_KINDS)
 _FLAG_TEXT = {True: "yes", False: "no"}
 """How a ``flag`` column is written (and read back, :data:`_CSV_FLAGS`)."""
 _CSV_FLAGS = {text: flag for flag, text in _FLAG_TEXT.items()}
-_CSV_ADDED = {"finished": True}
+_CSV_ADDED: dict[str, Any] = {
+    "finished": lambda values: True,
+    "algorithm": lambda values: algorithm_of_run_name(Path(values["run_dir"]).name),
+}
 """Columns added after results.csv files were first kept (in ``docs/``), and what a
-file without the column means: those grids had finished."""
+file without the column means (from the row's other values): those grids had finished,
+and their run names name the algorithm."""
 
 
 def _csv_text(records: list[RunRecord]) -> str:
@@ -352,8 +431,7 @@ def read_results_csv(path: str | Path) -> list[RunRecord]:
         values: dict[str, Any] = {}
         for field_name, kind in _CSV_KINDS.items():
             if field_name not in columns:
-                values[field_name] = _CSV_ADDED[field_name]
-                continue
+                continue  # an added column, filled in below
             raw = (row.get(field_name) or "").strip()
             if raw == "" and field_name in _CSV_OPTIONAL:
                 values[field_name] = None
@@ -373,6 +451,9 @@ def read_results_csv(path: str | Path) -> list[RunRecord]:
             elif kind in ("seconds", "rate"):
                 value = float(value)
             values[field_name] = value
+        for field_name, default in _CSV_ADDED.items():
+            if field_name not in columns:
+                values[field_name] = default(values)
         values["run_dir"] = Path(values["run_dir"])
         records.append(RunRecord(**values))
     return records
@@ -472,19 +553,21 @@ def _curves_figure(records: list[RunRecord], curves: dict[Path, list[dict[str, f
     import matplotlib.pyplot as plt
 
     names = sorted({r.furniture for r in records})
+    several = _several_algorithms(records)
     cols = min(4, len(names))
     rows = (len(names) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False, dpi=90)
     for ax, name in zip(axes.flat, names, strict=False):
-        for (reward,), runs in sorted(
-            _by([r for r in records if r.furniture == name], "reward").items()
+        for (reward, algorithm), runs in sorted(
+            _by([r for r in records if r.furniture == name], "reward", "algorithm").items()
         ):
             found = [curves[r.run_dir] for r in runs]
             found = [c for c in found if c]
             if not found:
                 continue
             steps, values = mean_curve(found)
-            ax.plot(steps, values, marker="o", markersize=3, label=reward)
+            label = _label(reward, algorithm, several)
+            ax.plot(steps, values, marker="o", markersize=3, label=label)
         ax.set_title(name)
         ax.set_xlabel("environment steps")
         ax.set_ylabel("SR_con (deterministic)")
@@ -521,8 +604,10 @@ def _bars_figure(records: list[RunRecord]):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rewards = list(dict.fromkeys(r for t in TABLE_REWARDS.values() for r in t))
-    rows = reward_rows(records, rewards)
+    # the tables' rewards in their order, then any other (one's own) in the runs'
+    tables = [r for t in TABLE_REWARDS.values() for r in t]
+    rewards = list(dict.fromkeys([*tables, *(r.reward for r in records)]))
+    rows = [row for row in reward_rows(records, rewards) if row["seeds"]]
     fig, ax = plt.subplots(figsize=(7, 3.5), dpi=90)
     x = np.arange(len(rows))
     a = [np.mean(r["sr_a"]) / r["furniture"] for r in rows]
@@ -530,7 +615,7 @@ def _bars_figure(records: list[RunRecord]):
     ax.bar(x - 0.2, a, 0.4, label="SR_a")
     ax.bar(x + 0.2, c, 0.4, label="SR_con")
     # anchored at their right end: centred, a long name ran into its neighbour's
-    ax.set_xticks(x, [r["reward"] for r in rows], rotation=25, ha="right", rotation_mode="anchor")
+    ax.set_xticks(x, [r["label"] for r in rows], rotation=25, ha="right", rotation_mode="anchor")
     ax.set_ylim(0, 1)
     ax.set_ylabel("success rate (mean over seeds)")
     ax.legend()
