@@ -36,6 +36,22 @@ def test_atomic_path_replaces_keeps_the_suffix_and_shares_the_file(tmp_path):
     assert _listing(out.parent) == ["table.csv"]
 
 
+def test_shared_mode_follows_the_umask_without_setting_it(tmp_path, monkeypatch):
+    import assemblerl.files as files
+
+    old = os.umask(0o027)
+    try:
+        assert shared_mode() == 0o640 and shared_mode(0o777) == 0o750
+        calls = []
+        real = os.umask
+        monkeypatch.setattr(os, "umask", lambda m: calls.append(m) or real(m))
+        assert files._umask() == 0o027
+        if Path("/proc/self/status").exists():
+            assert calls == []  # read, not set for a moment
+    finally:
+        os.umask(old)
+
+
 def test_several_files_are_all_written_before_any_replaces(tmp_path):
     a, b = tmp_path / "w.pt", tmp_path / "w.json"
     a.write_text("old a")

@@ -24,12 +24,26 @@ from pathlib import Path
 from assemblerl.errors import AssemblerlError
 
 
+def _umask() -> int:
+    """The process's umask. Linux (4.7 and later) shows it in ``/proc/self/status``;
+    elsewhere ``os.umask`` can read it only by setting it for a moment, in which a file
+    another thread creates gets the wrong mode."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
+
+
 def shared_mode(mode: int = 0o666) -> int:
     """``mode`` under the process's umask (``mkstemp`` makes 0600 files, ``mkdtemp``
     0700 folders; results are for sharing)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    return mode & ~umask
+    return mode & ~_umask()
 
 
 @contextmanager
@@ -62,6 +76,8 @@ def atomic_paths(*paths: str | os.PathLike[str]) -> Iterator[list[Path]]:
             os.chmod(tmp, shared_mode())
         for tmp, path in zip(temps, targets, strict=True):
             os.replace(tmp, path)
+        for folder in dict.fromkeys(path.parent for path in targets):
+            _fsync_folder(folder)  # the renames themselves survive a crash
     except Exception as exc:
         if disk_full(exc) is None:
             raise
@@ -71,6 +87,21 @@ def atomic_paths(*paths: str | os.PathLike[str]) -> Iterator[list[Path]]:
     finally:
         for tmp in temps:
             tmp.unlink(missing_ok=True)
+
+
+def _fsync_folder(folder: Path) -> None:
+    """Flush a folder's entries to disk (POSIX; a no-op where folders cannot be opened,
+    as on Windows)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass  # some file systems refuse fsync on a folder; the rename stands
+    finally:
+        os.close(fd)
 
 
 @contextmanager
