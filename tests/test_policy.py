@@ -92,13 +92,14 @@ def extractor(n_parts: int, hidden: int = FEATURE_DIM, seed: int = 0) -> Assembl
     return AssemblyGCNExtractor(obs_space(n_parts), hidden=hidden).eval()
 
 
-def kipf_layer(conv, x: np.ndarray, adj: np.ndarray) -> np.ndarray:
+def kipf_layer(conv, x: np.ndarray, adj: np.ndarray, relu: bool = True) -> np.ndarray:
     """ReLU(D^-1/2 (A + I) D^-1/2 X W^T + b), computed by hand in float64."""
     a = adj.astype(np.float64) + np.eye(len(adj))
     d = 1.0 / np.sqrt(a.sum(axis=1))
     w = conv.lin.weight.detach().double().numpy()
     b = conv.bias.detach().double().numpy()
-    return np.maximum((d[:, None] * a * d[None, :]) @ (x @ w.T) + b, 0.0)
+    out = (d[:, None] * a * d[None, :]) @ (x @ w.T) + b
+    return np.maximum(out, 0.0) if relu else out
 
 
 class FakeAssemblyEnv(gym.Env):
@@ -172,16 +173,20 @@ def test_batched_equals_per_sample_loop():
     np.testing.assert_allclose(batched.numpy(), single.numpy(), rtol=0, atol=1e-6)
 
 
-def test_matches_hand_computed_kipf_propagation():
+@pytest.mark.parametrize("last_relu", [True, False])
+def test_matches_hand_computed_kipf_propagation(last_relu):
+    # last_relu=False: the official code's network, no ReLU after the third layer
     ext = extractor(3, hidden=16)
+    ext.last_relu = last_relu
     obs = random_batch(3, 1, seed=2)
     x, adj = obs["node_features"][0].double().numpy(), obs["adjacency"][0].numpy()
     h = x
-    for conv in ext.convs:
-        h = kipf_layer(conv, h, adj)
+    for i, conv in enumerate(ext.convs):
+        h = kipf_layer(conv, h, adj, relu=i < 2 or last_relu)
     with torch.no_grad():
         out = ext(obs)[0].reshape(21, 16).double().numpy()
     np.testing.assert_allclose(out, h, rtol=1e-5, atol=1e-5)
+    assert (out.min() < 0.0) == (not last_relu)
 
 
 def test_isolated_component_is_unaffected_by_other_nodes():
@@ -233,7 +238,9 @@ def test_bad_observation_spaces_raise():
 def test_policy_kwargs_layout():
     kw = policy_kwargs()
     assert kw["features_extractor_class"] is AssemblyGCNExtractor
-    assert kw["features_extractor_kwargs"] == {"hidden": 256}
+    assert kw["features_extractor_kwargs"] == {"hidden": 256, "last_relu": True}
+    official = policy_kwargs(last_relu=False)["features_extractor_kwargs"]
+    assert AssemblyGCNExtractor(obs_space(2), **official).last_relu is False
     assert kw["net_arch"] == {"pi": [256, 256], "vf": [256, 256]}
     assert kw["activation_fn"] is torch.nn.ReLU
     assert policy_kwargs(64, (32,))["net_arch"] == {"pi": [32], "vf": [32]}

@@ -19,6 +19,11 @@ loops, which is what the environment provides. (The layer *sets* the diagonal to
 rather than adding to it, so an adjacency that already had self loops would not count
 them twice.) The self loop also means every node, connected or not, keeps its own
 feature, and an isolated node's output depends on its own feature only.
+
+The official code (METU-KALFA/AssembleRL, ``assembly_learning/utils/graph.py``) has no
+ReLU after its third layer, where the paper's eq. 3 has one; the default follows the
+paper, and ``last_relu=False`` (:class:`AssemblyGCNExtractor`, :func:`policy_kwargs`)
+gives the official code's network.
 """
 
 from __future__ import annotations
@@ -107,11 +112,15 @@ class AssemblyGCNExtractor(BaseFeaturesExtractor):
 
     :param observation_space: the environment's Dict observation space.
     :param hidden: width of every GCN layer (256 in the paper).
+    :param last_relu: a ReLU after the third layer too (the paper's eq. 3); False: none
+        there, as in the official code.
     :raises ObservationSpaceError: see :func:`graph_shape`.
     :raises ValueError: ``hidden < 1``.
     """
 
-    def __init__(self, observation_space: gym.spaces.Dict, hidden: int = 256) -> None:
+    def __init__(
+        self, observation_space: gym.spaces.Dict, hidden: int = 256, last_relu: bool = True
+    ) -> None:
         if hidden < 1:
             raise ValueError(f"hidden must be >= 1, got {hidden}")
         n_nodes, n_features = graph_shape(observation_space)
@@ -119,6 +128,7 @@ class AssemblyGCNExtractor(BaseFeaturesExtractor):
         self.n_nodes = n_nodes
         self.n_features = n_features
         self.hidden = hidden
+        self.last_relu = bool(last_relu)
         widths = [n_features] + [hidden] * N_GCN_LAYERS
         self.convs = nn.ModuleList(
             DenseGCNConv(c_in, c_out) for c_in, c_out in itertools.pairwise(widths)
@@ -127,8 +137,11 @@ class AssemblyGCNExtractor(BaseFeaturesExtractor):
     def node_embeddings(self, x: Tensor, adj: Tensor) -> Tensor:
         """``Z = GNN(X, A)``: ``(B, M, hidden)`` from ``x`` ``(B, M, F)``, ``adj`` ``(B, M, M)``."""
         h = x
-        for conv in self.convs:
-            h = torch.relu(conv(h, adj, add_loop=True))
+        last = len(self.convs) - 1
+        for i, conv in enumerate(self.convs):
+            h = conv(h, adj, add_loop=True)
+            if i < last or self.last_relu:
+                h = torch.relu(h)
         return h
 
     def forward(self, observations: dict[str, Tensor]) -> Tensor:
@@ -140,11 +153,15 @@ class AssemblyGCNExtractor(BaseFeaturesExtractor):
         return self.node_embeddings(x, adj).flatten(start_dim=1)
 
 
-def policy_kwargs(hidden: int = 256, net_arch: Sequence[int] = (256, 256)) -> dict[str, Any]:
+def policy_kwargs(
+    hidden: int = 256, net_arch: Sequence[int] = (256, 256), last_relu: bool = True
+) -> dict[str, Any]:
     """``policy_kwargs`` of the paper's network for ``(Maskable)PPO("MultiInputPolicy", ...)``.
 
     GCN extractor of width ``hidden``, then separate actor and critic MLPs with hidden
     layers ``net_arch`` and ReLU activations (paper eq. 4; SB3's default would be Tanh).
+    ``last_relu=False``: no ReLU after the third GCN layer (the official code's network;
+    see the module docstring).
 
     >>> sorted(policy_kwargs())
     ['activation_fn', 'features_extractor_class', 'features_extractor_kwargs', 'net_arch']
@@ -154,7 +171,7 @@ def policy_kwargs(hidden: int = 256, net_arch: Sequence[int] = (256, 256)) -> di
         raise ValueError(f"net_arch widths must be >= 1, got {list(net_arch)}")
     return {
         "features_extractor_class": AssemblyGCNExtractor,
-        "features_extractor_kwargs": {"hidden": int(hidden)},
+        "features_extractor_kwargs": {"hidden": int(hidden), "last_relu": bool(last_relu)},
         "net_arch": {"pi": list(layers), "vf": list(layers)},
         "activation_fn": nn.ReLU,
     }
