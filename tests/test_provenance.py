@@ -151,6 +151,9 @@ def test_the_environment_command_shows_what_a_training_of_the_command_records():
     assert record["float_fingerprint"] == _fingerprint_in_a_process(**pinned)
     table = _python("-m", "assemblerl", "environment", "--threads", "2")
     assert "torch 2," in table and _fingerprint_in_a_process(2, **pinned) in table
+    # numba's threads as the compiled loops set them in a run (from OMP_NUM_THREADS)
+    one = json.loads(_python("-m", "assemblerl", "environment", "--json", OMP_NUM_THREADS="1"))
+    assert one["numba_threads"] == 1
 
 
 def test_source_commit_is_dirty_with_a_new_module_under_src(tmp_path):

@@ -263,7 +263,7 @@ def environment(
         typer.Option(
             "--threads",
             min=1,
-            help="PyTorch threads for the float fingerprint [default: train's torch_threads].",
+            help="PyTorch threads for the float fingerprint \\[default: train's torch_threads].",
         ),
     ] = None,
     as_json: Annotated[

@@ -210,6 +210,11 @@ def environment_record() -> dict[str, Any]:
     try:
         import numba
 
+        # the compiled loops set numba's threads from OMP_NUM_THREADS when imported: the
+        # record counts them as a process that runs the loops has them (assemblerl
+        # environment imports nothing else that would)
+        import assemblerl.geometry.compiled  # noqa: F401
+
         numba_threads: int | None = numba.get_num_threads()
     except ImportError:  # pragma: no cover - numba is a dependency
         numba_threads = None
