@@ -124,11 +124,15 @@ def main() -> None:
         label = _count(furniture, None, rule="label", time_limit=limit)
         assemblies = "-"
         if not args.no_assemblies and isinstance(main_count, int):
-            finals = count_correct_sequences(
-                furniture, strict, method="states", assemblies=True, time_limit=limit
-            )
-            assert finals.correct == main_count
-            assemblies = f"{finals.assemblies:,}"
+            try:  # the state search can take far longer than the count (Liden)
+                finals = count_correct_sequences(
+                    furniture, strict, method="states", assemblies=True, time_limit=limit
+                )
+            except CountTimeLimitError as exc:
+                assemblies = _cell(exc)
+            else:
+                assert finals.correct == main_count
+                assemblies = f"{finals.assemblies:,}"
         pairs = correct_site_pairs(furniture, strict)
         n_real = sum(p.real for p in pairs)
         seconds = time.perf_counter() - start

@@ -97,7 +97,14 @@ def test_with_seed_names_the_seed_and_the_valid_parts():
 
 
 @pytest.mark.parametrize(
-    ("seed", "needle"), [("bogus", "'bogus'"), ("99", "seed part 99"), ("-1", "seed part -1")]
+    ("seed", "needle"),
+    [
+        ("bogus", "'bogus'"),
+        ("99", "seed part 99"),
+        ("-1", "seed part -1"),
+        ("--1", "seed part '--1'"),  # not a number: int() refused it after isdigit passed
+        ("²", "seed part '²'"),
+    ],
 )
 def test_cli_bad_seed_exits_2(seed, needle):
     _fails(["library", "show", "--seed", seed, "--no-count"], needle, "0 top", "4 leg4")

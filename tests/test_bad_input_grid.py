@@ -377,6 +377,15 @@ def test_compare_a_grid_with_its_own_results_csv(grid):
     assert "2 cells in both: 2 ended the same, 0 differently" in " ".join(result.output.split())
 
 
+def test_compare_refuses_a_side_without_runs(grid, tmp_path):
+    # a mistyped or empty folder would compare as "0 cells in both" and exit 0
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for args in ((empty, grid), (grid, empty)):
+        result = _compare(*args)
+        assert result.exit_code == 2 and f"{empty}: no runs" in " ".join(result.output.split())
+
+
 def test_results_csv_has_a_column_per_record_field_and_reads_back_the_records(grid):
     """The CSV's columns are RunRecord's fields in order, and reading the CSV gives the
     records it was written from (compare reads references this way)."""

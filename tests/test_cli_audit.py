@@ -39,13 +39,22 @@ def test_audit_prints_the_library_counts_and_writes_every_step(tmp_path):
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # no temp file
 
 
+def test_audit_of_correct_steps_only():
+    # --wrong 0, as audit_furniture takes: no wrong step, its column says so
+    args = ["audit", "proc_stool_s1", "--reward", "assemblerl", "--orders", "1", "--wrong", "0"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    row = next(line for line in result.output.splitlines() if " assemblerl " in line)
+    assert " - " in row and "nan" not in row
+
+
 @pytest.mark.parametrize(
     ("args", "fragment"),
     [
         (["--reward", "nope"], "unknown reward 'nope'"),
         (["--registration", "bogus"], "unknown registration 'bogus'"),
         (["--orders", "0"], "--orders must be >= 1"),
-        (["--wrong", "-1"], "--wrong must be >= 1"),
+        (["--wrong", "-1"], "--wrong must be >= 0, got -1"),
         (["--n-points", "0"], "--n-points must be >= 1, got 0"),
         (["lack"], "give the folder of its XMLs"),
         (["proc_nosuch_s0"], "unknown furniture 'proc_nosuch_s0'"),

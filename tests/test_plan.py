@@ -145,6 +145,18 @@ def test_a_reward_ending_on_the_last_allowed_step_is_named(max_steps, ended_by):
     assert plan.ended_by == ended_by and len(plan.steps) == max_steps
 
 
+def test_a_plan_names_the_n_th_its_reward_used():
+    # reward_kwargs' n_th is what the rewards beside it were decided by, not the preset's
+    env = AssemblyEnv(
+        furniture=FURNITURE, n_points=2000, encoder="descriptor", reward_kwargs={"n_th": 3}
+    )
+    env.reset(seed=0)
+    sequence = iter(next(correct_sequences(env.ground_truth, env.state, np.random.default_rng(0))))
+    plan = make_plan(lambda e, obs: next(sequence), env)
+    assert plan.n_th == 3 != env.preset.n_th
+    assert all(s.reward == (5.0 if s.incorrectness <= 3 else -5.0) for s in plan.steps)
+
+
 def test_json_round_trip(oracle, tmp_path):
     plan, _ = oracle
     path = write_plan(plan, tmp_path / "sub" / "plan.json")
@@ -338,6 +350,7 @@ def test_publish_replaces_the_outputs_of_an_earlier_plan(tmp_path):
     out = tmp_path / "out"
     publish(out, write(3))
     (out / "notes.txt").write_text("mine")
+    (out / "training.png").write_text("an assemble's curves")  # not written by the next
     publish(out, write(1))
     assert (out / "plan.json").read_text() == "1 steps"
     assert sorted(p.name for p in (out / "steps").iterdir()) == ["step_00.png", "step_01.png"]

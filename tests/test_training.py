@@ -566,6 +566,33 @@ def test_a_model_of_another_env_is_named_before_any_episode(run_dir):
     check_policy_fits(policy, make_env_fn(TrainConfig.load(run_dir / "config.json"))(), run_dir)
 
 
+@pytest.mark.slow
+def test_resuming_a_finished_run_checks_its_summary_before_printing_it(run_dir, tmp_path):
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from assemblerl.cli import app
+
+    copy = tmp_path / run_dir.name
+    shutil.copytree(run_dir, copy)
+    summary = json.loads((copy / "summary.json").read_text())
+
+    def resume(**changes):
+        (copy / "summary.json").write_text(json.dumps({**summary, **changes}))
+        return CliRunner().invoke(app, ["train", "--resume", str(copy)])
+
+    done = resume(last_evaluation={**summary["last_evaluation"], "sr_a": 2 / 3})
+    assert done.exit_code == 0, done.output
+    assert "SR_a 0.67" in done.output  # a mean over episodes, not rounded to 1
+    for changes, message in (
+        ({"wall_time": "12"}, "'wall_time' must be a finite number >= 0, got '12'"),
+        ({"last_evaluation": [1, 2]}, "'last_evaluation' must be a JSON object or null"),
+    ):
+        result = resume(**changes)
+        assert result.exit_code == 2 and message in result.output, result.output
+
+
 def test_resume_refuses_other_options_out_included(tmp_path):
     from typer.testing import CliRunner
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Annotated
 
@@ -69,7 +70,8 @@ def _load(name: str, library: Path | None, sites_per_part: int):
 def _seed_value(seed: str) -> int | str:
     """A ``--seed`` value: an index if it is a number, else a part name."""
     text = seed.strip()
-    return int(text) if text.lstrip("-").isdigit() else seed
+    # ASCII digits only: str.isdigit also takes "²", which int() refuses
+    return int(text) if re.fullmatch(r"-?[0-9]+", text) else seed
 
 
 @library_app.command("list")

@@ -116,6 +116,8 @@ def _merge(staging: Path, out: Path) -> None:
     for name in (SHEET_FILE, MEASURES_FILE, TRAINING_FILE, PLAN_FILE):
         if (staging / name).exists():
             os.replace(staging / name, out / name)
+        else:  # an earlier plan's (a training curve beside a plan of no run) goes
+            (out / name).unlink(missing_ok=True)
 
 
 def assemble_command(

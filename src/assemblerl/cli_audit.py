@@ -82,13 +82,13 @@ def audit_command(
 
     try:  # everything is checked before any work
         counts = [
-            (orders, "--orders"),
-            (wrong, "--wrong"),
-            (1 if n_points is None else n_points, "--n-points"),
+            (orders, "--orders", 1),
+            (wrong, "--wrong", 0),  # 0: correct steps only, as audit_furniture takes
+            (1 if n_points is None else n_points, "--n-points", 1),
         ]
-        for number, label in counts:
-            if number < 1:
-                raise ArgumentError(f"{label} must be >= 1, got {number}")
+        for number, label, least in counts:
+            if number < least:
+                raise ArgumentError(f"{label} must be >= {least}, got {number}")
         problem = seed_problem("--seed", seed)
         if problem:
             raise ArgumentError(problem)
@@ -132,7 +132,7 @@ def audit_command(
                     mode,
                     escape(s.reward_name),
                     f"{s.accepted}/{s.n_correct} ({s.accepted_share:.0%})",
-                    f"{s.rejected}/{s.n_wrong} ({s.rejected_share:.0%})",
+                    f"{s.rejected}/{s.n_wrong} ({s.rejected_share:.0%})" if s.n_wrong else "-",
                     "met" if s.meets_goal else "missed",
                     f"{seconds:.0f}",
                 )

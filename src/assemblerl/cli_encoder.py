@@ -57,11 +57,11 @@ def command_line(out: Path, config: PretrainConfig, progress: bool = True) -> st
         f"--n-train {config.n_train}",
         f"--n-val {config.n_val}",
         f"--batch-size {config.batch_size}",
-        f"--lr {config.lr:g}",
-        f"--dropout {config.dropout:g}",
+        f"--lr {config.lr!r}",
+        f"--dropout {config.dropout!r}",
         f"--bn-points {config.bn_points or 0}",
         f"--eval-points {config.eval_points or 0}",
-        f"--furniture-fraction {aug.furniture_fraction:g}",
+        f"--furniture-fraction {aug.furniture_fraction!r}",
     ]
     if not progress:
         args.append("--no-progress")

@@ -126,23 +126,37 @@ def train_command(
 
 
 def _print_summary(run_dir: Path) -> None:
-    import json
+    from assemblerl.report import run_record
+    from assemblerl.training import read_json
 
-    summary = json.loads((run_dir / "summary.json").read_text())  # checked by the run
-    last = summary["last_evaluation"] or {}
-    solved = summary["first_solved_step"]
+    try:  # a resumed finished run's summary was only checked for its keys
+        record = run_record(run_dir)
+    except (AssemblerlError, OSError) as exc:
+        _fail(exc)
+    last = read_json(run_dir / "summary.json", "the run's summary").get("last_evaluation") or {}
+    reward = last.get("episode_reward")
+    shown = (
+        f", reward {reward:.1f}"
+        if isinstance(reward, (int, float)) and not isinstance(reward, bool)
+        else ""
+    )
     console.print(f"run directory: {run_dir}")
     console.print(
-        f"{summary['timesteps']} steps in {summary['wall_time']:.0f} s; last evaluation: "
-        f"SR_con {last.get('sr_con', 0):.2f}, SR_a {last.get('sr_a', 0):.0f}, "
-        f"reward {last.get('episode_reward', 0):.1f}"
+        f"{record.timesteps} steps in {record.wall_time:.0f} s; last evaluation: "
+        f"SR_con {record.sr_con:.2f}, SR_a {_share(record.sr_a)}{shown}"
     )
-    if solved is None:
+    if record.first_solved_step is None:
         console.print("not yet assembled correctly by the deterministic policy")
     else:
-        console.print(
-            f"first correct assembly at step {solved} ({summary['first_solved_seconds']:.0f} s)"
-        )
+        seconds = record.first_solved_seconds
+        when = "" if seconds is None else f" ({seconds:.0f} s)"
+        console.print(f"first correct assembly at step {record.first_solved_step}{when}")
+
+
+def _share(value: float) -> str:
+    """SR_a as a whole number when it is one (one evaluation episode), else 2 decimals
+    (a mean over several episodes)."""
+    return str(int(value)) if float(value).is_integer() else f"{value:.2f}"
 
 
 def evaluate_command(
@@ -283,12 +297,20 @@ def compare_command(
     SR_con, SR_a), matched by run name; exit code 1 when any did. A cell unfinished in
     either (no final model yet: a grid still running) has not ended and is not compared;
     the summary counts and names such cells."""
-    from assemblerl.report import COMPARED, compare_results, differing_values, read_results
+    from assemblerl.report import (
+        COMPARED,
+        ReportError,
+        compare_results,
+        differing_values,
+        read_results,
+    )
 
     try:
-        found = compare_results(
-            read_results(results), read_results(reference), (str(results), str(reference))
-        )
+        sides = [read_results(results), read_results(reference)]
+        for source, records in zip((results, reference), sides, strict=True):
+            if not records:  # a mistyped or empty folder compares as "0 cells in both"
+                raise ReportError(f"{source}: no runs (no run directory with a summary.json)")
+        found = compare_results(*sides, (str(results), str(reference)))
     except (AssemblerlError, ValueError) as exc:
         _fail(exc)
     if found.differ:

@@ -362,7 +362,9 @@ def make_plan(
         part_names=tuple(furniture.part_names),
         seed=furniture.seed,
         reward=env.reward_fn.name,
-        n_th=int(env.preset.n_th),
+        # the reward's own n_th (reward_kwargs) when it has one, as the env's registration
+        # follows it: the threshold drawn beside the rewards is the one they used
+        n_th=int(getattr(env.reward_fn.config, "n_th", env.preset.n_th)),
         d_th=float(env.preset.d_th),
         max_steps=int(env.preset.max_steps),
         deterministic=deterministic,

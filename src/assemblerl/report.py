@@ -158,7 +158,7 @@ def _value(
     return value
 
 
-def _record(run: Path) -> RunRecord:
+def run_record(run: Path) -> RunRecord:
     """The record of one run directory; :class:`RunDirectoryError` names a missing,
     unreadable or malformed ``config.json`` or ``summary.json`` and the key at fault."""
     config_path, summary_path = run / CONFIG_FILE, run / SUMMARY_FILE
@@ -206,7 +206,7 @@ def collect(grid_dir: str | Path) -> list[RunRecord]:
 
     :raises RunDirectoryError: naming a run's missing or corrupt ``config.json`` or
         ``summary.json``, or the key in it that is missing or of the wrong type."""
-    return [_record(path.parent) for path in sorted(Path(grid_dir).glob(f"*/{SUMMARY_FILE}"))]
+    return [run_record(path.parent) for path in sorted(Path(grid_dir).glob(f"*/{SUMMARY_FILE}"))]
 
 
 def _by(records, *keys):
