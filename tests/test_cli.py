@@ -137,3 +137,17 @@ def test_library_commands_read_the_library_variable_as_train_does(monkeypatch):
     assert listed.exit_code == 0 and "table_lack_0825" in listed.output
     shown = CliRunner().invoke(app, ["library", "show", "lack", "--no-count"])
     assert shown.exit_code == 0 and "seed part: 4_part4" in shown.output
+
+
+def test_errors_go_to_stderr_so_that_output_can_be_redirected():
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-m", "assemblerl", "library", "show", "proc_nosuch_s0", "--no-count"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr.startswith("error: unknown furniture 'proc_nosuch_s0'")

@@ -13,6 +13,9 @@ from rich.markup import escape
 from assemblerl.errors import AssemblerlWarning
 
 console = Console(width=110)
+err_console = Console(width=110, stderr=True)
+"""Errors, warnings and interrupts go to stderr, so that a command's output
+(``environment --json``, a table) can be piped or redirected on its own."""
 
 # typer needs Optional here on Python 3.10 (it reads the annotation at run time)
 OptionalPath = Optional[Path]  # noqa: UP045
@@ -35,14 +38,14 @@ LibraryOpt = Annotated[
 def fail(exc: Exception | str) -> NoReturn:
     """Print ``error: <exc>`` on one line, however long (paths are not wrapped, and the
     message is text, not rich markup), and exit with code 2."""
-    console.print(f"[red]error:[/red] {escape(str(exc))}", soft_wrap=True)
+    err_console.print(f"[red]error:[/red] {escape(str(exc))}", soft_wrap=True)
     raise typer.Exit(2)
 
 
 def interrupted(exc: Exception) -> NoReturn:
     """Print what a Ctrl-C stopped (one line: where, and how to go on) and exit with
     130, the shell's code for an interrupt."""
-    console.print(f"[yellow]{escape(str(exc))}[/yellow]", soft_wrap=True)
+    err_console.print(f"[yellow]{escape(str(exc))}[/yellow]", soft_wrap=True)
     raise typer.Exit(130) from None
 
 
@@ -54,7 +57,7 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
     (Python's format adds the package's source line, which is not the user's); others
     as Python shows them."""
     if issubclass(category, AssemblerlWarning):
-        console.print(f"[yellow]warning:[/yellow] {escape(str(message))}", soft_wrap=True)
+        err_console.print(f"[yellow]warning:[/yellow] {escape(str(message))}", soft_wrap=True)
     else:
         _PYTHON_SHOWWARNING(message, category, filename, lineno, file, line)
 
